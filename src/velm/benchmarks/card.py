@@ -1,0 +1,432 @@
+"""Benchmark cards: a benchmark as data (YAML, TOML or JSON), validated strictly.
+
+A card gives the state and action names, the action box, dt, the horizon, the initial box, the dynamics as
+expression strings in update form (``theta: theta + dt*omega``), optional named constants and intermediate
+definitions, optional noise variables, the safety formula, the reward expression, optional state clipping and
+optional sticky per-episode flags. See ``docs/cards.md`` for the format.
+
+Expression contexts:
+
+- ``define`` and ``dynamics``: the current state s_t, the action a_t, noise variables, constants, ``dt`` and
+  earlier definitions.
+- ``reward``: the successor state s_{t+1} by its plain names (after state clipping), the current state as
+  ``prev_<name>``, the action, ``cost`` (1.0 iff s_{t+1} violates the formula), the flags (1.0 / 0.0),
+  constants, ``dt``, and the definitions (evaluated at s_t, a_t).
+- ``flags``: conditions over the successor state; a flag is 0 at reset and becomes 1 for the rest of the episode
+  from the first successor state where its condition holds (it is updated before the reward is computed).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import tomllib
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import sympy
+import yaml
+
+from velm.errors import CardError, ExpressionError, SpecError
+from velm.expr import parse_arith, symbol
+
+__all__ = ["Card", "NoiseSpec", "load_card", "card_from_dict"]
+
+_FIELDS = {
+    "name", "description", "state", "action", "dt", "horizon", "initial", "constants", "define", "noise",
+    "dynamics", "safe", "reward", "state_clip", "flags",
+}
+_REQUIRED = ["name", "state", "action", "dt", "horizon", "initial", "dynamics", "safe", "reward"]
+_RESERVED = {"dt", "cost", "t", "pi", "E", "where", "and", "or", "not"}
+
+
+@dataclass(frozen=True)
+class NoiseSpec:
+    """A noise variable drawn afresh at every step: ``normal`` (std = scale) or ``uniform`` in [-scale, scale]."""
+
+    kind: str
+    scale: float
+
+
+@dataclass(frozen=True)
+class Card:
+    """A validated benchmark: everything an environment and a verification problem need."""
+
+    name: str
+    state_names: tuple[str, ...]
+    action_names: tuple[str, ...]
+    action_low: np.ndarray
+    action_high: np.ndarray
+    dt: float
+    horizon: int
+    init_low: np.ndarray
+    init_high: np.ndarray
+    dynamics: tuple[str, ...]
+    spec: str
+    reward: str
+    description: str = ""
+    constants: Mapping[str, float] = field(default_factory=dict)
+    define: Mapping[str, str] = field(default_factory=dict)
+    noise: Mapping[str, NoiseSpec] = field(default_factory=dict)
+    state_clip_low: np.ndarray | None = None
+    state_clip_high: np.ndarray | None = None
+    flags: Mapping[str, str] = field(default_factory=dict)
+    source: str | None = None
+
+    # ------------------------------------------------------------------ derived objects
+    @property
+    def n_state(self) -> int:
+        return len(self.state_names)
+
+    @property
+    def n_action(self) -> int:
+        return len(self.action_names)
+
+    @property
+    def init_box(self) -> np.ndarray:
+        """The initial box as an (n, 2) array."""
+        return np.stack([self.init_low, self.init_high], axis=1)
+
+    def _constant_map(self) -> dict[sympy.Symbol, sympy.Expr]:
+        consts = {symbol("dt"): _exact(self.dt)}
+        consts.update({symbol(k): _exact(v) for k, v in self.constants.items()})
+        return consts
+
+    def definition_exprs(self) -> dict[str, sympy.Expr]:
+        """The ``define`` entries as sympy over state, action and noise symbols (constants substituted)."""
+        names = [*self.state_names, *self.action_names, *self.noise, *self.constants, "dt"]
+        consts = self._constant_map()
+        out: dict[str, sympy.Expr] = {}
+        for key, text in self.define.items():
+            e = _parse_field(text, [*names, *out], f"define.{key}", self.source)
+            e = e.xreplace(consts).xreplace({symbol(k): v for k, v in out.items()})
+            out[key] = e
+        return out
+
+    def dynamics_exprs(self) -> tuple[sympy.Expr, ...]:
+        """Next-state expressions over state, action and noise symbols, with constants and definitions inlined."""
+        names = [*self.state_names, *self.action_names, *self.noise, *self.constants, "dt", *self.define]
+        consts = self._constant_map()
+        defs = {symbol(k): v for k, v in self.definition_exprs().items()}
+        exprs = []
+        for s, text in zip(self.state_names, self.dynamics):
+            e = _parse_field(text, names, f"dynamics.{s}", self.source)
+            exprs.append(e.xreplace(consts).xreplace(defs))
+        return tuple(exprs)
+
+    def reward_expr(self) -> sympy.Expr:
+        """The reward over successor names, ``prev_`` names, actions, ``cost`` and the flags."""
+        prev = {symbol(s): symbol(f"prev_{s}") for s in self.state_names}
+        names = [
+            *self.state_names, *(f"prev_{s}" for s in self.state_names), *self.action_names, "cost",
+            *self.flags, *self.constants, "dt", *self.define,
+        ]
+        e = _parse_field(self.reward, names, "reward", self.source)
+        defs = {symbol(k): v.xreplace(prev) for k, v in self.definition_exprs().items()}
+        return e.xreplace(self._constant_map()).xreplace(defs)
+
+    def flag_exprs(self) -> dict[str, sympy.Expr]:
+        """Each flag's condition as a 0/1 sympy Piecewise over the successor state."""
+        names = [*self.state_names, *self.constants, "dt"]
+        out = {}
+        for key, text in self.flags.items():
+            e = _parse_field(f"where({text}, 1, 0)", names, f"flags.{key}", self.source)
+            out[key] = e.xreplace(self._constant_map())
+        return out
+
+    def spec_obj(self):
+        """The safety formula as a :class:`velm.spec.Spec` over the state names."""
+        from velm.spec import parse as parse_spec
+
+        try:
+            return parse_spec(self.spec, list(self.state_names))
+        except SpecError as exc:
+            raise CardError(str(exc), "safe", self.source) from exc
+
+    def true_model(self, eps: Any = 0.0):
+        """The card's dynamics as a :class:`velm.model.SymbolicModel` with every noise variable set to 0."""
+        from velm.model.symbolic import SymbolicModel
+
+        zero = {symbol(k): sympy.Integer(0) for k in self.noise}
+        exprs = [e.xreplace(zero) for e in self.dynamics_exprs()]
+        return SymbolicModel(self.state_names, self.action_names, exprs, eps, meta={"source": f"card:{self.name}"})
+
+    def make_reward(self):
+        """A vectorised reward function with per-episode flag state (see :class:`RewardFunction`)."""
+        from velm.benchmarks.compiled import RewardFunction
+
+        return RewardFunction(self)
+
+    def with_overrides(self, **overrides: Any) -> "Card":
+        """A copy with some fields replaced (``horizon=50``, ``dt=0.01``, ``initial={...}``, ``spec=...``),
+        validated again."""
+        d = self.to_dict()
+        aliases = {"spec": "safe"}
+        for k, v in overrides.items():
+            key = aliases.get(k, k)
+            if key not in _FIELDS:
+                raise CardError(f"unknown override {k!r}; known: {', '.join(sorted(_FIELDS | {'spec'}))}")
+            if key == "initial" and isinstance(v, Mapping):
+                merged = dict(d["initial"])
+                merged.update(v)
+                v = merged
+            d[key] = v
+        return card_from_dict(d, source=self.source)
+
+    def to_dict(self) -> dict:
+        """The card as plain data (what a YAML card holds)."""
+        d: dict[str, Any] = {
+            "name": self.name,
+            "description": self.description,
+            "state": list(self.state_names),
+            "action": {
+                "names": list(self.action_names),
+                "low": self.action_low.tolist(),
+                "high": self.action_high.tolist(),
+            },
+            "dt": self.dt,
+            "horizon": self.horizon,
+            "initial": {s: [float(lo), float(hi)] for s, lo, hi in zip(self.state_names, self.init_low, self.init_high)},
+            "dynamics": dict(zip(self.state_names, self.dynamics)),
+            "safe": self.spec,
+            "reward": self.reward,
+        }
+        if self.constants:
+            d["constants"] = dict(self.constants)
+        if self.define:
+            d["define"] = dict(self.define)
+        if self.noise:
+            d["noise"] = {k: {"kind": v.kind, "scale": v.scale} for k, v in self.noise.items()}
+        if self.state_clip_low is not None:
+            d["state_clip"] = {"low": self.state_clip_low.tolist(), "high": self.state_clip_high.tolist()}
+        if self.flags:
+            d["flags"] = dict(self.flags)
+        return d
+
+    def to_yaml(self) -> str:
+        return yaml.safe_dump(self.to_dict(), sort_keys=False)
+
+
+# ---------------------------------------------------------------------------------------- loading
+def _exact(x: float) -> sympy.Expr:
+    """A card number as the exact rational of its shortest decimal (0.02 means 1/50, not the double)."""
+    if isinstance(x, int):
+        return sympy.Integer(x)
+    from fractions import Fraction
+
+    f = Fraction(repr(float(x)))
+    return sympy.Rational(f.numerator, f.denominator)
+
+
+def _parse_field(text: Any, names: Sequence[str], where: str, source: str | None) -> sympy.Expr:
+    if not isinstance(text, str):
+        if isinstance(text, (int, float)) and not isinstance(text, bool):
+            text = repr(text)
+        else:
+            raise CardError(f"expected an expression string, got {type(text).__name__}", where, source)
+    try:
+        return parse_arith(text, names)
+    except ExpressionError as exc:
+        raise CardError(str(exc), where, source) from exc
+
+
+def _number(v: Any, where: str, source: str | None) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise CardError(f"expected a number, got {v!r}", where, source)
+    if not math.isfinite(v):
+        raise CardError(f"expected a finite number, got {v!r}", where, source)
+    return v
+
+
+def _names(v: Any, where: str, source: str | None) -> tuple[str, ...]:
+    if not isinstance(v, list) or not v:
+        raise CardError("expected a non-empty list of names", where, source)
+    out = []
+    for i, n in enumerate(v):
+        if not isinstance(n, str) or not n.isidentifier() or n in _RESERVED or n.startswith("prev_"):
+            raise CardError(
+                f"item {i}: {n!r} is not a usable name (identifiers only; not reserved: "
+                f"{', '.join(sorted(_RESERVED))}; not starting with 'prev_')",
+                where, source,
+            )
+        out.append(n)
+    if len(set(out)) != len(out):
+        raise CardError(f"names repeat: {out}", where, source)
+    return tuple(out)
+
+
+def _bounds_vector(v: Any, n: int, where: str, source: str | None) -> np.ndarray:
+    if isinstance(v, (int, float)) and not isinstance(v, bool):
+        return np.full(n, _number(v, where, source), dtype=float)
+    if not isinstance(v, list) or len(v) != n:
+        raise CardError(f"expected a number or a list of {n} numbers, got {v!r}", where, source)
+    return np.array([_number(x, f"{where}[{i}]", source) for i, x in enumerate(v)], dtype=float)
+
+
+def _mapping(raw: Mapping, key: str, source: str | None, required: bool = False) -> dict:
+    v = raw.get(key, None)
+    if v is None:
+        if required:
+            raise CardError("is required", key, source)
+        return {}
+    if not isinstance(v, Mapping):
+        raise CardError(f"expected a mapping, got {type(v).__name__}", key, source)
+    return dict(v)
+
+
+def card_from_dict(raw: Mapping[str, Any], source: str | None = None) -> Card:
+    """Validate plain data (as read from a card file) into a :class:`Card`. Every problem is a CardError naming
+    the field."""
+    if not isinstance(raw, Mapping):
+        raise CardError("a card must be a mapping of fields", None, source)
+    unknown = sorted(set(raw) - _FIELDS)
+    if unknown:
+        raise CardError(f"unknown field(s) {', '.join(unknown)}; known fields: {', '.join(sorted(_FIELDS))}",
+                        None, source)
+    for key in _REQUIRED:
+        if key not in raw or raw[key] is None:
+            raise CardError("is required", key, source)
+
+    name = raw["name"]
+    if not isinstance(name, str) or not name.strip():
+        raise CardError("expected a non-empty string", "name", source)
+    description = raw.get("description") or ""
+    if not isinstance(description, str):
+        raise CardError("expected a string", "description", source)
+    state = _names(raw["state"], "state", source)
+    n = len(state)
+
+    action = raw["action"]
+    if not isinstance(action, Mapping):
+        raise CardError("expected a mapping with names, low, high", "action", source)
+    extra = sorted(set(action) - {"names", "low", "high"})
+    if extra:
+        raise CardError(f"unknown field(s) {', '.join(extra)} (expected names, low, high)", "action", source)
+    for key in ("names", "low", "high"):
+        if key not in action:
+            raise CardError("is required", f"action.{key}", source)
+    action_names = _names(action["names"], "action.names", source)
+    m = len(action_names)
+    low = _bounds_vector(action["low"], m, "action.low", source)
+    high = _bounds_vector(action["high"], m, "action.high", source)
+    if np.any(low > high):
+        raise CardError(f"inverted bounds: low {low.tolist()} > high {high.tolist()}", "action", source)
+
+    dt = _number(raw["dt"], "dt", source)
+    if dt <= 0:
+        raise CardError(f"must be positive, got {dt}", "dt", source)
+    horizon = raw["horizon"]
+    if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
+        raise CardError(f"must be a positive integer, got {horizon!r}", "horizon", source)
+
+    initial = _mapping(raw, "initial", source, required=True)
+    missing = [s for s in state if s not in initial]
+    extra = [k for k in initial if k not in state]
+    if missing or extra:
+        raise CardError(f"needs exactly one [low, high] per state variable; missing {missing}, unknown {extra}",
+                        "initial", source)
+    init_low = np.empty(n)
+    init_high = np.empty(n)
+    for i, s in enumerate(state):
+        iv = initial[s]
+        if isinstance(iv, (int, float)) and not isinstance(iv, bool):
+            iv = [iv, iv]
+        if not isinstance(iv, list) or len(iv) != 2:
+            raise CardError(f"expected [low, high], got {iv!r}", f"initial.{s}", source)
+        lo = _number(iv[0], f"initial.{s}", source)
+        hi = _number(iv[1], f"initial.{s}", source)
+        if lo > hi:
+            raise CardError(f"empty (inverted) interval [{lo}, {hi}]", f"initial.{s}", source)
+        init_low[i], init_high[i] = lo, hi
+
+    constants = _mapping(raw, "constants", source)
+    for k, v in constants.items():
+        _names([k], f"constants.{k}", source)
+        _number(v, f"constants.{k}", source)
+    noise_raw = _mapping(raw, "noise", source)
+    noise: dict[str, NoiseSpec] = {}
+    for k, v in noise_raw.items():
+        _names([k], f"noise.{k}", source)
+        if not isinstance(v, Mapping) or set(v) != {"kind", "scale"}:
+            raise CardError("expected {kind: normal|uniform, scale: number}", f"noise.{k}", source)
+        if v["kind"] not in ("normal", "uniform"):
+            raise CardError(f"kind must be 'normal' or 'uniform', got {v['kind']!r}", f"noise.{k}", source)
+        scale = _number(v["scale"], f"noise.{k}.scale", source)
+        if scale < 0:
+            raise CardError("scale must be non-negative", f"noise.{k}.scale", source)
+        noise[k] = NoiseSpec(v["kind"], float(scale))
+    define = _mapping(raw, "define", source)
+    for k in define:
+        _names([k], f"define.{k}", source)
+    flags = _mapping(raw, "flags", source)
+    for k in flags:
+        _names([k], f"flags.{k}", source)
+    all_names = [*state, *action_names, *constants, *noise, *define, *flags]
+    if len(set(all_names)) != len(all_names):
+        dup = sorted({x for x in all_names if all_names.count(x) > 1})
+        raise CardError(f"names used twice across state/action/constants/noise/define/flags: {dup}", None, source)
+
+    dynamics_raw = _mapping(raw, "dynamics", source, required=True)
+    missing = [s for s in state if s not in dynamics_raw]
+    extra = [k for k in dynamics_raw if k not in state]
+    if missing or extra:
+        raise CardError(f"needs one update expression per state variable; missing {missing}, unknown {extra}",
+                        "dynamics", source)
+    dynamics = tuple(str(dynamics_raw[s]) if isinstance(dynamics_raw[s], (int, float)) else dynamics_raw[s]
+                     for s in state)
+
+    clip_low = clip_high = None
+    if raw.get("state_clip") is not None:
+        sc = _mapping(raw, "state_clip", source)
+        if set(sc) != {"low", "high"}:
+            raise CardError("expected {low: ..., high: ...}", "state_clip", source)
+        clip_low = _bounds_vector(sc["low"], n, "state_clip.low", source)
+        clip_high = _bounds_vector(sc["high"], n, "state_clip.high", source)
+        if np.any(clip_low > clip_high):
+            raise CardError("inverted bounds", "state_clip", source)
+        if np.any(init_low < clip_low) or np.any(init_high > clip_high):
+            raise CardError("the initial box must lie inside the state clip box", "state_clip", source)
+
+    safe = raw["safe"]
+    reward = raw["reward"]
+    if not isinstance(safe, str):
+        raise CardError("expected a formula string", "safe", source)
+    if not isinstance(reward, (str, int, float)) or isinstance(reward, bool):
+        raise CardError("expected an expression string", "reward", source)
+
+    card = Card(
+        name=name.strip(), description=description.strip(), state_names=state, action_names=action_names,
+        action_low=low, action_high=high, dt=dt, horizon=horizon, init_low=init_low, init_high=init_high,
+        dynamics=dynamics, spec=safe, reward=str(reward), constants=constants,
+        define={k: (str(v) if isinstance(v, (int, float)) else v) for k, v in define.items()},
+        noise=noise, state_clip_low=clip_low, state_clip_high=clip_high,
+        flags={k: v for k, v in flags.items()}, source=source,
+    )
+    # parse everything now, so that a bad card fails at load time with the field named
+    card.dynamics_exprs()
+    card.reward_expr()
+    card.flag_exprs()
+    card.spec_obj()
+    return card
+
+
+def load_card(path: str | Path) -> Card:
+    """Read and validate a card from a ``.yaml``/``.yml``, ``.toml`` or ``.json`` file."""
+    p = Path(path)
+    if not p.is_file():
+        raise CardError(f"no such card file: {p}")
+    text = p.read_text()
+    try:
+        if p.suffix in (".yaml", ".yml"):
+            raw = yaml.safe_load(text)
+        elif p.suffix == ".toml":
+            raw = tomllib.loads(text)
+        elif p.suffix == ".json":
+            raw = json.loads(text)
+        else:
+            raise CardError(f"unknown card format {p.suffix!r}: use .yaml, .toml or .json", None, str(p))
+    except (yaml.YAMLError, tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
+        raise CardError(f"cannot be read: {exc}", None, str(p)) from exc
+    return card_from_dict(raw, source=str(p))

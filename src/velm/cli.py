@@ -1,0 +1,113 @@
+"""The ``velm`` command. Only this module (and the benchmark scripts) print."""
+
+from __future__ import annotations
+
+import logging
+from typing import Optional
+
+import numpy as np
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from velm.errors import VelmError
+
+app = typer.Typer(help="velm: verified safe exploration in reinforcement learning.", no_args_is_help=True,
+                  pretty_exceptions_enable=False)
+bench_app = typer.Typer(help="Benchmark scripts that print tables (speed, precision).", no_args_is_help=True)
+app.add_typer(bench_app, name="bench")
+import shutil
+
+# tables are wide: never squeeze them below 130 columns, even when the output is not a terminal
+console = Console(width=max(130, shutil.get_terminal_size((130, 40)).columns))
+
+
+def _fail(exc: Exception) -> None:
+    console.print(f"[bold red]error:[/] {exc}")
+    raise typer.Exit(code=2)
+
+
+@app.callback()
+def _main(verbose: bool = typer.Option(False, "--verbose", "-v", help="Log progress details.")) -> None:
+    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+
+
+@app.command()
+def envs() -> None:
+    """List the built-in benchmarks."""
+    from velm.benchmarks import card, gym_id, names
+
+    table = Table(title="velm benchmarks")
+    for col in ("name", "gym id", "state", "action", "dt", "H", "safety formula"):
+        table.add_column(col)
+    for name in names():
+        c = card(name)
+        table.add_row(name, gym_id(name), f"{c.n_state} ({', '.join(c.state_names)})",
+                      f"{c.n_action} ({', '.join(c.action_names)})", f"{c.dt:g}", str(c.horizon), " ".join(c.spec.split()))
+    console.print(table)
+
+
+@app.command()
+def rollout(
+    benchmark: str = typer.Argument(..., help="A built-in name (see `velm envs`) or a card file (.yaml/.toml/.json)."),
+    policy: str = typer.Option("random", help="random | zero"),
+    episodes: int = typer.Option(5, min=1),
+    seed: int = typer.Option(0),
+) -> None:
+    """Run episodes with a fixed policy in the real environment and report return and unsafe steps."""
+    from velm.benchmarks import make
+
+    try:
+        if policy not in ("random", "zero"):
+            raise VelmError(f"unknown policy {policy!r}: use random or zero")
+        env = make(benchmark)
+        rng = np.random.default_rng(seed)
+        returns, unsafe = [], []
+        with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                      console=console, transient=True) as progress:
+            task = progress.add_task(f"{env.unwrapped.card.name} ({policy})", total=episodes)
+            for ep in range(episodes):
+                s, _ = env.reset(seed=seed + ep)
+                ret, bad, done = 0.0, 0, False
+                while not done:
+                    if policy == "random":
+                        a = rng.uniform(env.action_space.low, env.action_space.high)
+                    else:
+                        a = np.zeros(env.action_space.shape)
+                    s, r, term, trunc, info = env.step(a)
+                    ret += r
+                    bad += int(info["unsafe"])
+                    done = term or trunc
+                returns.append(ret)
+                unsafe.append(bad)
+                progress.advance(task)
+    except VelmError as exc:
+        _fail(exc)
+    table = Table(title=f"{benchmark}: {episodes} episodes, policy {policy}, seed {seed}")
+    for col in ("episode", "return", "unsafe steps"):
+        table.add_column(col, justify="right")
+    for i, (r, u) in enumerate(zip(returns, unsafe)):
+        table.add_row(str(i), f"{r:.3f}", str(u))
+    table.add_row("mean", f"{np.mean(returns):.3f}", f"{np.mean(unsafe):.1f}", style="bold")
+    console.print(table)
+
+
+def _print_rows(title: str, rows: list[dict]) -> None:
+    table = Table(title=title)
+    if not rows:
+        console.print(f"{title}: no rows")
+        return
+    for col in rows[0]:
+        table.add_column(str(col), justify="right")
+    for row in rows:
+        table.add_row(*[f"{v:.4g}" if isinstance(v, float) else str(v) for v in row.values()])
+    console.print(table)
+
+
+def main() -> None:  # pragma: no cover - console entry point
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()
