@@ -93,6 +93,68 @@ def rollout(
     console.print(table)
 
 
+@app.command()
+def train(
+    benchmark: str = typer.Argument("pendulum", help="A built-in name or a card file."),
+    preset: str = typer.Option("quick", help="quick | paper"),
+    seed: int = typer.Option(0),
+    method: str = typer.Option("velm", help="velm (shielded, Algorithm 1) | sac (unshielded baseline, real env)"),
+    set_: list[str] = typer.Option([], "--set", help="Override a config key: --set real_episodes=30 --set sac.learning_rate=1e-4"),
+    out: str = typer.Option("runs", help="Directory under which the run directory is created."),
+    resume: Optional[str] = typer.Option(None, help="Continue the run in this directory from its last checkpoint."),
+) -> None:
+    """Train with verified safe exploration (or the SAC baseline) and write a run directory."""
+    from velm.train import train as run_train
+
+    overrides = {}
+    for item in set_:
+        if "=" not in item:
+            _fail(VelmError(f"--set expects key=value, got {item!r}"))
+        k, v = item.split("=", 1)
+        overrides[k.strip()] = v.strip()
+    counters = {"unsafe": 0, "episodes": 0, "epoch": 0, "phase": "start"}
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  TextColumn("{task.fields[status]}"), console=console) as progress:
+        task = progress.add_task(f"{benchmark} ({method})", total=None, status="")
+
+        def on_event(e: dict) -> None:
+            if e["kind"] == "episode":
+                counters["episodes"] = e["episode"] + 1
+                counters["unsafe"] = e["cumulative_unsafe_steps"]
+                progress.update(task, total=e["budget"], completed=counters["episodes"])
+            elif e["kind"] == "phase":
+                counters["phase"], counters["epoch"] = e["phase"], e["epoch"]
+            elif e["kind"] == "sac":
+                counters["phase"] = f"network {e['steps']}/{e['of']} (model return {e['return']:.1f})"
+            progress.update(task, status=f"epoch {counters['epoch']} · {counters['phase']} · "
+                                         f"unsafe steps {counters['unsafe']}")
+
+        try:
+            result = run_train(benchmark, preset, seed, method=method, out=out, resume=resume, progress=on_event,
+                               **overrides)
+        except VelmError as exc:
+            _fail(exc)
+    s = result.summary
+    table = Table(title=f"velm train {s['benchmark']} — method {s['method']}, preset {s['preset']}, seed {s['seed']}")
+    table.add_column("quantity")
+    table.add_column("value", justify="right")
+    rows = [
+        ("real episodes", s["real_episodes"]),
+        ("unsafe steps, random phase (epoch 0)", s["unsafe_random_phase"]),
+        ("unsafe steps after epoch 0", s["unsafe_after_random"]),
+        ("final return (mean of the last epoch's real episodes)", s["final_return"]),
+        ("shield intervention rate", s["intervention_rate"]),
+        ("real transitions outside the model's F", s["model_outside"]),
+        ("epochs verified / failed", f"{s['verified_epochs']} / {s['failed_epochs']}"),
+        ("seconds: model / network / shield",
+         f"{s['model_seconds']:.1f} / {s['network_seconds']:.1f} / {s['shield_seconds']:.1f}"),
+        ("run directory", str(result.path)),
+    ]
+    for k, v in rows:
+        table.add_row(k, f"{v:.4g}" if isinstance(v, float) else str(v))
+    console.print(table)
+
+
 def _print_rows(title: str, rows: list[dict]) -> None:
     table = Table(title=title)
     if not rows:

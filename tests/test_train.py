@@ -1,0 +1,152 @@
+"""Algorithm 1 end to end on a tiny budget: files, safety, resume after SIGKILL, determinism."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from velm.errors import ConfigError
+from velm.train import TrainConfig, apply_overrides, preset, train
+
+# a tiny but real run: pendulum with a 40-step horizon, 4 random episodes, then shielded episodes
+TINY = {
+    "card.horizon": 40,
+    "real_episodes": 7,
+    "episodes_per_epoch": 3,
+    "max_epochs": 3,
+    "verify_retries": 1,
+    "sac.steps_per_epoch": 400,
+    "sac.eval_every": 200,
+    "sac.learning_starts": 100,
+    "sac.eval_episodes": 1,
+    "sac.batch_size": 64,
+    "sac.net_arch": "32,32",
+    "distill.max_iters": 15,
+    "distill.max_seconds": 20,
+    "distill.rollouts": 20,
+}
+
+
+def _rows(path: Path, name: str) -> list[dict]:
+    with open(path / name, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _check_consistent(run_dir: Path, budget: int) -> list[dict]:
+    metrics = _rows(run_dir, "metrics.csv")
+    assert [int(m["episode"]) for m in metrics] == list(range(len(metrics)))  # no row lost or duplicated
+    cum = 0
+    for m in metrics:
+        cum += int(m["unsafe_steps"])
+        assert int(m["cumulative_unsafe_steps"]) == cum
+        assert int(m["steps"]) == 40
+        assert 0 <= int(m["interventions"]) <= int(m["steps"])
+    assert len(metrics) <= budget
+    epochs = _rows(run_dir, "epochs.csv")
+    assert [int(e["epoch"]) for e in epochs] == list(range(len(epochs)))
+    return metrics
+
+
+def test_end_to_end_tiny_run(tmp_path):
+    result = train("pendulum", "quick", seed=0, out=tmp_path, **TINY)
+    d = result.path
+    for f in ("config.json", "metrics.csv", "epochs.csv", "events.jsonl", "summary.json", "plots/curves.png",
+              "models/model_0.json", "checkpoint/state.json"):
+        assert (d / f).exists(), f
+    cfg = json.loads((d / "config.json").read_text())
+    assert cfg["config"]["seed"] == 0 and "torch" in cfg["versions"] and cfg["card"]["horizon"] == 40
+    metrics = _check_consistent(d, 7)
+    assert [m["phase"] for m in metrics[:4]] == ["random"] * 4
+    shielded = [m for m in metrics if m["phase"] == "shielded"]
+    epochs = _rows(d, "epochs.csv")
+    verified = [e for e in epochs if e["verification"] == "verified"]
+    # honest accounting: shielded episodes happen only in epochs whose controller was verified (or reused)
+    if not verified:
+        assert not shielded
+    for m in shielded:
+        assert int(m["unsafe_steps"]) == 0  # Lemma 1 on the real (deterministic) pendulum
+        assert m["interventions"] != ""  # counted, possibly zero
+    for e in epochs[1:]:
+        assert float(e["model_seconds"]) >= 0 and float(e["network_seconds"]) > 0
+        assert 0 < float(e["theorem1_bound"]) <= 1
+    assert result.summary["real_episodes"] == len(metrics)
+    # every event line is JSON
+    for line in (d / "events.jsonl").read_text().splitlines():
+        json.loads(line)
+
+
+def test_same_seed_gives_same_metrics(tmp_path):
+    small = {**TINY, "real_episodes": 5, "max_epochs": 1}
+    a = train("pendulum", "quick", seed=3, out=tmp_path / "a", plots=False, **small)
+    b = train("pendulum", "quick", seed=3, out=tmp_path / "b", plots=False, **small)
+    cols = ["episode", "epoch", "phase", "return", "unsafe_steps", "interventions", "model_outside"]
+    ra = [[m[c] for c in cols] for m in a.metrics]
+    rb = [[m[c] for c in cols] for m in b.metrics]
+    assert ra == rb
+
+
+def test_resume_after_sigkill(tmp_path):
+    out = tmp_path / "runs"
+    args = [sys.executable, "-m", "velm.cli", "train", "pendulum", "--out", str(out), "--seed", "1"]
+    for k, v in TINY.items():
+        args += ["--set", f"{k}={v}"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    deadline = time.time() + 240
+    run_dir = None
+    try:
+        # kill it once epoch 0 is checkpointed and the run is inside epoch 1 (model learning / SAC / shield)
+        while time.time() < deadline:
+            dirs = list(out.glob("pendulum-velm-s1-*"))
+            if dirs and (dirs[0] / "checkpoint" / "state.json").exists():
+                run_dir = dirs[0]
+                state = json.loads((run_dir / "checkpoint" / "state.json").read_text())
+                if state["epoch"] >= 1:
+                    time.sleep(1.0)
+                    break
+            if proc.poll() is not None:
+                break
+            time.sleep(0.2)
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    assert run_dir is not None, "the run never wrote its first checkpoint"
+    before = _rows(run_dir, "metrics.csv")
+    events_before = [json.loads(x)["event"] for x in (run_dir / "events.jsonl").read_text().splitlines()]
+    assert "finished" not in events_before, "the run finished before it could be killed: make it longer"
+    result = train(resume=run_dir)
+    metrics = _check_consistent(run_dir, 7)
+    assert len(metrics) >= len(before) >= 4
+    assert [m["phase"] for m in metrics[:4]] == ["random"] * 4
+    assert result.summary["real_episodes"] == len(metrics)
+    events = [json.loads(x)["event"] for x in (run_dir / "events.jsonl").read_text().splitlines()]
+    assert "resume" in events and events[-1] == "finished"
+    # resuming a finished run changes nothing
+    train(resume=run_dir)
+    assert _rows(run_dir, "metrics.csv") == metrics
+
+
+def test_config_overrides_and_errors():
+    cfg = apply_overrides(preset("cartpole", "paper"), {"sac.learning_rate": "5e-4", "real_episodes": "30",
+                                                        "feed_real_to_sac": "true", "sac.net_arch": "16,16"})
+    assert cfg.sac.learning_rate == 5e-4 and cfg.real_episodes == 30 and cfg.feed_real_to_sac
+    assert cfg.sac.net_arch == (16, 16)
+    assert preset("cartpole", "paper").sac.learning_rate == 1e-4  # the artifact's cartpole setting
+    assert TrainConfig.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(ConfigError, match="unknown key"):
+        apply_overrides(cfg, {"sac.learnin_rate": "1"})
+    with pytest.raises(ConfigError, match="expected a float"):
+        apply_overrides(cfg, {"sac.learning_rate": "fast"})
+    with pytest.raises(ConfigError, match="unknown preset"):
+        preset("pendulum", "huge")
+    with pytest.raises(ConfigError, match="method"):
+        apply_overrides(cfg, {"method": "ppo"})
