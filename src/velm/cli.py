@@ -155,6 +155,64 @@ def train(
     console.print(table)
 
 
+@app.command()
+def experiment(
+    grid: str = typer.Argument(..., help="A grid YAML: benchmarks, seeds, methods, preset, overrides, backend."),
+    out: str = typer.Option("experiments", help="The experiment directory is created under this one."),
+    backend: Optional[str] = typer.Option(None, help="local | ray (default: the grid's, else local)"),
+    workers: Optional[int] = typer.Option(None, help="Parallel runs (default: the number of cores)."),
+    no_report: bool = typer.Option(False, "--no-report", help="Do not write the report at the end."),
+) -> None:
+    """Run a grid of benchmarks × seeds × methods (resumable: finished cells are never re-run)."""
+    from velm.experiments import load_grid, report, run
+
+    try:
+        g = load_grid(grid)
+    except VelmError as exc:
+        _fail(exc)
+    total = len(g.cells())
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  TextColumn("{task.fields[status]}"), console=console) as progress:
+        task = progress.add_task(f"grid {g.name}", total=total, status="")
+
+        def on_event(e: dict) -> None:
+            eta = e.get("eta_seconds")
+            eta_s = f" · about {eta / 60:.1f} min left" if eta else ""
+            progress.update(task, completed=e["done"] + e["failed"],
+                            status=f"running {e['running']} · failed {e['failed']}{eta_s}")
+
+        try:
+            result = run(g, out, backend=backend, workers=workers, progress=on_event)
+        except VelmError as exc:
+            _fail(exc)
+    table = Table(title=f"experiment {g.name}: {total} cells in {result.seconds / 60:.1f} min")
+    for col in ("cell", "status", "attempts", "seconds"):
+        table.add_column(col)
+    for o in result.outcomes:
+        table.add_row(o.id, o.status, str(o.attempts), f"{o.seconds:.0f}")
+    console.print(table)
+    for o in result.failed:
+        console.print(f"[red]{o.id}[/]: {o.error.splitlines()[0] if o.error else 'failed'}")
+    if not no_report:
+        try:
+            path = report(result.path)
+            console.print(f"report: {path}")
+        except VelmError as exc:
+            _fail(exc)
+
+
+@app.command("report")
+def report_cmd(path: str = typer.Argument(..., help="An experiment directory.")) -> None:
+    """Aggregate an experiment into report.md, CSV tables and Figures 4 and 5."""
+    from velm.experiments import report
+
+    try:
+        out = report(path)
+    except VelmError as exc:
+        _fail(exc)
+    console.print(out.read_text())
+
+
 def _print_rows(title: str, rows: list[dict]) -> None:
     table = Table(title=title)
     if not rows:

@@ -173,7 +173,10 @@ def apply_overrides(cfg: TrainConfig, overrides: Mapping[str, Any]) -> TrainConf
         if head == "sac" and rest:
             if rest not in sac_fields:
                 raise ConfigError(f"unknown key {key!r}; sac keys: {', '.join(sorted(sac_fields))}")
-            sac[rest] = _coerce(value, sac_fields[rest], key) if isinstance(value, str) else value
+            if isinstance(value, str):
+                sac[rest] = _coerce(value, sac_fields[rest], key)
+            else:
+                sac[rest] = tuple(value) if isinstance(value, list) else value
         elif head in ("distill", "model", "card") and rest:
             target = {"distill": distill, "model": model, "card": card}[head]
             target[rest] = _number_or_text(value) if isinstance(value, str) else value

@@ -461,13 +461,17 @@ def _summary(rd: RunDir, cfg: TrainConfig) -> dict:
 
 def train(benchmark: str = "pendulum", preset: str = "quick", seed: int = 0, *, method: str = "velm",
           out: str | Path = "runs", resume: str | Path | None = None, progress: ProgressFn | None = None,
-          plots: bool = True, **overrides: Any) -> RunResult:
+          plots: bool = True, run_dir: str | Path | None = None, **overrides: Any) -> RunResult:
     """Run Algorithm 1 (or the SAC baseline) and return the run's rows and summary.
 
     ``overrides`` are config keys (``real_episodes=30``, ``sac={"steps_per_epoch": 500}`` is not accepted: use
     dotted keys through :func:`velm.train.config.apply_overrides`, e.g. ``**{"sac.steps_per_epoch": 500}``).
     With ``resume`` the run in that directory continues from its last checkpoint (its saved config is used).
+    With ``run_dir`` the run is created at exactly that path, or resumed there if it already holds a run
+    (this is how an experiment grid names its cells).
     """
+    if resume is None and run_dir is not None and (Path(run_dir) / "config.json").is_file():
+        resume = run_dir
     if resume is not None:
         rd = RunDir.open(resume)
         saved = rd.read_config()
@@ -477,7 +481,10 @@ def train(benchmark: str = "pendulum", preset: str = "quick", seed: int = 0, *, 
         cfg = make_preset(str(benchmark), preset, method=method, seed=seed)
         cfg = apply_overrides(cfg, overrides)
         card = _card_of(cfg)
-        rd = RunDir.create(out, f"{card.name}-{cfg.method}-s{cfg.seed}")
+        if run_dir is not None:
+            rd = RunDir.create_at(run_dir)
+        else:
+            rd = RunDir.create(out, f"{card.name}-{cfg.method}-s{cfg.seed}")
         rd.write_config(cfg.to_dict(), {"card": card.to_dict()})
         rd.event("start", benchmark=card.name, method=cfg.method, seed=cfg.seed, preset=cfg.preset)
     run = _Run(cfg, card, rd, progress)

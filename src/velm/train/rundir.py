@@ -85,6 +85,22 @@ class RunDir:
         raise ConfigError(f"could not create a unique run directory under {root}")
 
     @classmethod
+    def create_at(cls, path: str | Path) -> "RunDir":
+        """A fresh run directory at exactly ``path`` (an experiment's cell); fails if it already holds files."""
+        p = Path(path)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            p.mkdir()
+        except FileExistsError:
+            if any(p.iterdir()):
+                raise ConfigError(f"{p} already exists and is not empty; resume it instead") from None
+        rd = cls(p)
+        for name, cols in (("metrics.csv", METRICS_COLUMNS), ("epochs.csv", EPOCH_COLUMNS)):
+            _atomic_write(p / name, ",".join(cols) + "\n")
+        (p / "events.jsonl").touch()
+        return rd
+
+    @classmethod
     def open(cls, path: str | Path) -> "RunDir":
         p = Path(path)
         if not (p / "config.json").is_file():

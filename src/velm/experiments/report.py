@@ -1,0 +1,217 @@
+"""``velm report``: aggregate an experiment across seeds into report.md, CSV tables and the paper's figures.
+
+Aggregation is over seeds: mean with the min-max range (the paper's Figures 4-5 shade min-max over 5 seeds).
+Curves are indexed by real episodes only (model episodes never enter metrics.csv).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from velm.errors import ConfigError
+
+__all__ = ["report", "PAPER_TABLE1", "PAPER_TABLE2"]
+
+#: shared/benchmarks.md: the paper's Table 1 (VELM / SPICE intervention rates)
+PAPER_TABLE1 = {"pendulum": (0.07, 0.00), "acc": (0.23, 0.78), "obstacle": (0.11, 0.70),
+                "obstacle_mid": (0.26, 0.34), "road_2d": (0.03, 0.18), "car_racing": (0.17, 0.44),
+                "cartpole": (0.12, 0.81), "cartpole_move": (0.16, 0.55), "cartpole_swing": (0.01, 0.78),
+                "lalo": (0.49, 0.79)}
+#: the paper's Table 2 (model / network / shield seconds)
+PAPER_TABLE2 = {"pendulum": (6.4, 184, 17.1), "acc": (490, 616, 57), "obstacle": (18.6, 657, 33.3),
+                "obstacle_mid": (47.7, 662, 437), "road_2d": (19.8, 884, 62), "car_racing": (41.2, 648, 209),
+                "cartpole": (21.0, 578, 177), "cartpole_move": (13.3, 302, 385),
+                "cartpole_swing": (13.2, 311, 10.5), "lalo": (47.8, 302, 808)}
+#: the artifact's shielded-episode returns
+ARTIFACT_RETURNS = {"pendulum": -2.36, "acc": 530, "obstacle": -654, "obstacle_mid": -1030, "road_2d": -2268,
+                    "car_racing": -2478, "cartpole": -20.1, "cartpole_move": 0.080, "cartpole_swing": 0.00083,
+                    "lalo": -133}
+
+
+@dataclass
+class _Cell:
+    benchmark: str
+    method: str
+    seed: int
+    metrics: list[dict]
+    epochs: list[dict]
+    summary: dict
+
+
+def _read(path: Path) -> list[_Cell]:
+    cells = []
+    for d in sorted((path / "cells").glob("*")):
+        if not (d / "summary.json").is_file():
+            continue
+        cfg = json.loads((d / "config.json").read_text())
+        with open(d / "metrics.csv", newline="") as f:
+            metrics = list(csv.DictReader(f))
+        with open(d / "epochs.csv", newline="") as f:
+            epochs = list(csv.DictReader(f))
+        cells.append(_Cell(cfg["card"]["name"], cfg["config"]["method"], int(cfg["config"]["seed"]), metrics,
+                           epochs, json.loads((d / "summary.json").read_text())))
+    return cells
+
+
+def _curves(cells: list[_Cell], key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Mean, min and max over seeds of a per-episode column, on the episodes all seeds reached."""
+    series = [np.array([float(m[key]) for m in c.metrics]) for c in cells]
+    n = min(len(s) for s in series)
+    stack = np.stack([s[:n] for s in series])
+    return np.arange(n), stack.mean(0), stack.min(0), stack.max(0)
+
+
+def _fmt(x: Any, digits: int = 3) -> str:
+    if x is None or (isinstance(x, float) and not np.isfinite(x)):
+        return "–"
+    if isinstance(x, float):
+        return f"{x:.{digits}g}"
+    return str(x)
+
+
+def _mean_range(values: list[float]) -> str:
+    vals = [v for v in values if v is not None]
+    if not vals:
+        return "–"
+    if len(vals) == 1:
+        return _fmt(float(vals[0]))
+    return f"{_fmt(float(np.mean(vals)))} [{_fmt(float(np.min(vals)))}, {_fmt(float(np.max(vals)))}]"
+
+
+def _figure(groups: dict[str, dict[str, list[_Cell]]], key: str, ylabel: str, out: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(groups)
+    cols = min(5, len(names))
+    rows = int(np.ceil(len(names) / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 2.9 * rows), dpi=110, squeeze=False)
+    colours = {"velm": "#1f77b4", "sac": "#d62728"}
+    for ax, b in zip(axes.flat, names):
+        for method, cells in groups[b].items():
+            x, mean, lo, hi = _curves(cells, key)
+            c = colours.get(method, None)
+            ax.plot(x, mean, color=c, lw=1.4, label=method)
+            ax.fill_between(x, lo, hi, color=c, alpha=0.2, lw=0)
+        ax.set_title(b, fontsize=10)
+        ax.set_xlabel("real episodes", fontsize=8)
+        ax.set_ylabel(ylabel, fontsize=8)
+        ax.tick_params(labelsize=7)
+    for ax in list(axes.flat)[len(names):]:
+        ax.set_axis_off()
+    axes.flat[0].legend(frameon=False, fontsize=8)
+    fig.suptitle(title, fontsize=11)
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+
+
+def report(path: str | Path) -> Path:
+    """Write ``report.md``, ``table1.csv``, ``table2.csv``, ``summary.csv``, ``figure4.png`` and ``figure5.png``
+    into the experiment directory; return the path of report.md."""
+    path = Path(path)
+    cells = _read(path)
+    if not cells:
+        raise ConfigError(f"{path} has no finished cells to report on (run `velm experiment` first)")
+    groups: dict[str, dict[str, list[_Cell]]] = {}
+    for c in cells:
+        groups.setdefault(c.benchmark, {}).setdefault(c.method, []).append(c)
+    methods = sorted({c.method for c in cells}, key=lambda m: (m != "velm", m))
+    _figure(groups, "return", "episode return", path / "figure4.png", "Figure 4: return vs real episodes (mean, min–max over seeds)")
+    _figure(groups, "cumulative_unsafe_steps", "cumulative unsafe steps", path / "figure5.png",
+            "Figure 5: cumulative unsafe steps vs real episodes (mean, min–max over seeds)")
+
+    rows = []
+    for b, by_m in groups.items():
+        for m in methods:
+            cs = by_m.get(m, [])
+            if not cs:
+                continue
+            s = [c.summary for c in cs]
+            rows.append({
+                "benchmark": b, "method": m, "seeds": len(cs),
+                "final_return": _mean_range([x["final_return"] for x in s]),
+                "unsafe_random": _mean_range([x["unsafe_random_phase"] for x in s]),
+                "unsafe_after_epoch0": _mean_range([x["unsafe_after_random"] for x in s]),
+                "intervention_rate": _mean_range([x["intervention_rate"] for x in s]) if m == "velm" else "–",
+                "model_s": _mean_range([x["model_seconds"] for x in s]),
+                "network_s": _mean_range([x["network_seconds"] for x in s]),
+                "shield_s": _mean_range([x["shield_seconds"] for x in s]),
+                "verified_epochs": _mean_range([x["verified_epochs"] for x in s]),
+                "failed_epochs": _mean_range([x["failed_epochs"] for x in s]),
+                "model_outside": _mean_range([x["model_outside"] for x in s]),
+                "_unsafe_total": sum(x["unsafe_after_random"] for x in s),
+            })
+    with open(path / "summary.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=[k for k in rows[0] if not k.startswith("_")], extrasaction="ignore")
+        w.writeheader()
+        w.writerows(rows)
+    with open(path / "table1.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["benchmark", "velm_intervention_rate", "paper_velm", "paper_spice"])
+        for r in rows:
+            if r["method"] == "velm":
+                p = PAPER_TABLE1.get(r["benchmark"], (None, None))
+                w.writerow([r["benchmark"], r["intervention_rate"], p[0], p[1]])
+    with open(path / "table2.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["benchmark", "method", "model_s", "network_s", "shield_s", "paper_model_s", "paper_network_s",
+                    "paper_shield_s"])
+        for r in rows:
+            p = PAPER_TABLE2.get(r["benchmark"], (None, None, None))
+            w.writerow([r["benchmark"], r["method"], r["model_s"], r["network_s"], r["shield_s"], *p])
+
+    totals = {m: sum(r["_unsafe_total"] for r in rows if r["method"] == m) for m in methods}
+    lines = [f"# Experiment report: {path.name}", "",
+             f"{len(cells)} finished runs: benchmarks {', '.join(groups)}; methods {', '.join(methods)}; "
+             f"seeds per cell: {sorted({c.seed for c in cells})}. Values are mean [min, max] over seeds; returns and "
+             "unsafe steps count real episodes only.", "",
+             "## Summary per method", ""]
+    for m in methods:
+        parts = [f"**{m}**: {totals[m]} unsafe steps after epoch 0 across the grid"]
+        for o in methods:
+            if o != m and totals[o] > 0:
+                parts.append(f"{100 * (1 - totals[m] / totals[o]):.1f}% fewer than {o}")
+            elif o != m:
+                parts.append(f"{o} had 0")
+        lines.append("- " + "; ".join(parts))
+    lines += ["", "## Results", "",
+              "| benchmark | method | seeds | final return | unsafe (random phase) | unsafe (after epoch 0) | "
+              "intervention rate | model s | network s | shield s | verified / failed epochs | outside F | artifact return |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['benchmark']} | {r['method']} | {r['seeds']} | {r['final_return']} | {r['unsafe_random']} | "
+                     f"{r['unsafe_after_epoch0']} | {r['intervention_rate']} | {r['model_s']} | {r['network_s']} | "
+                     f"{r['shield_s']} | {r['verified_epochs']} / {r['failed_epochs']} | {r['model_outside']} | "
+                     f"{_fmt(ARTIFACT_RETURNS.get(r['benchmark']))} |")
+    lines += ["", "## Table 1: shield intervention rate (velm here vs the paper)", "",
+              "| benchmark | velm (here) | VELM (paper) | SPICE (paper) |", "|---|---|---|---|"]
+    for r in rows:
+        if r["method"] == "velm":
+            p = PAPER_TABLE1.get(r["benchmark"], (None, None))
+            lines.append(f"| {r['benchmark']} | {r['intervention_rate']} | {_fmt(p[0])} | {_fmt(p[1])} |")
+    lines += ["", "## Table 2: seconds spent on model / network / shield (velm here vs the paper)", "",
+              "| benchmark | model (here) | network (here) | shield (here) | paper (model / network / shield) |",
+              "|---|---|---|---|---|"]
+    for r in rows:
+        if r["method"] == "velm":
+            p = PAPER_TABLE2.get(r["benchmark"])
+            paper = " / ".join(_fmt(float(x)) for x in p) if p else "–"
+            lines.append(f"| {r['benchmark']} | {r['model_s']} | {r['network_s']} | {r['shield_s']} | {paper} |")
+    lines += ["", "## Figures", "", "![Figure 4](figure4.png)", "", "![Figure 5](figure5.png)", ""]
+    status = path / "status.json"
+    if status.exists():
+        failed = {k: v for k, v in json.loads(status.read_text()).items() if v["status"] == "failed"}
+        if failed:
+            lines += ["## Failed cells", ""] + [f"- {k}: {v['error'].splitlines()[0]}" for k, v in failed.items()]
+    out = path / "report.md"
+    out.write_text("\n".join(lines) + "\n")
+    return out

@@ -1,0 +1,225 @@
+"""Running a grid: every cell is a normal ``velm train`` run directory under ``<experiment>/cells/<id>``.
+
+Backends: ``local`` (a process pool sized to the cores, each run single-threaded) and ``ray`` (one Ray task per
+cell, against a running cluster given by address, or a local instance started for the experiment). A cell that
+fails is retried (``retries`` times, default once); a grid can be resumed: finished cells are never re-run and
+a cell killed half-way continues from its own last checkpoint.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import time
+import traceback
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from velm.errors import ConfigError
+from velm.experiments.grid import Cell, Grid, grid_from_dict, load_grid
+
+__all__ = ["run", "CellOutcome", "ExperimentResult", "cell_finished"]
+
+log = logging.getLogger(__name__)
+
+ProgressFn = Callable[[dict], None]
+
+
+@dataclass
+class CellOutcome:
+    id: str
+    status: str          # "finished", "failed", "skipped (already finished)"
+    attempts: int
+    seconds: float
+    error: str = ""
+
+
+@dataclass
+class ExperimentResult:
+    path: Path
+    grid: Grid
+    outcomes: list[CellOutcome] = field(default_factory=list)
+    seconds: float = 0.0
+
+    @property
+    def failed(self) -> list[CellOutcome]:
+        return [o for o in self.outcomes if o.status == "failed"]
+
+
+def cell_finished(cell_dir: Path) -> bool:
+    """A cell is finished when its run wrote its summary and its final checkpoint says so."""
+    try:
+        state = json.loads((cell_dir / "checkpoint" / "state.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return False
+    return bool(state.get("finished")) and (cell_dir / "summary.json").is_file()
+
+
+def _run_cell(cell_dict: dict, cell_dir: str) -> dict:
+    """Run (or continue) one cell in this process, single-threaded. Returns a JSON-able outcome."""
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    os.environ.setdefault("MKL_NUM_THREADS", "1")
+    from velm.train import train
+
+    t0 = time.perf_counter()
+    d = Path(cell_dir)
+    if d.exists() and not (d / "config.json").is_file():
+        shutil.rmtree(d)  # killed before its config was written: nothing of value inside
+    try:
+        train(cell_dict["benchmark"], cell_dict["preset"], cell_dict["seed"], method=cell_dict["method"],
+              run_dir=d, **{**cell_dict["overrides"], "torch_threads": 1})
+        return {"ok": True, "seconds": time.perf_counter() - t0, "error": ""}
+    except Exception as exc:  # a failed cell is reported, never allowed to take the grid down
+        return {"ok": False, "seconds": time.perf_counter() - t0,
+                "error": f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=6)}"}
+
+
+def _write_status(path: Path, outcomes: dict[str, CellOutcome]) -> None:
+    tmp = path / ".status.json.tmp"
+    tmp.write_text(json.dumps({k: asdict(v) for k, v in outcomes.items()}, indent=2))
+    os.replace(tmp, path / "status.json")
+
+
+def _local_backend(jobs: list[tuple[Cell, Path]], workers: int, submit_done: Callable):
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")  # torch and fork do not mix
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        pending = {}
+        queue = list(jobs)
+        while queue or pending:
+            while queue and len(pending) < workers:
+                cell, d = queue.pop(0)
+                fut = pool.submit(_run_cell, _cell_dict(cell), str(d))
+                pending[fut] = (cell, d)
+                submit_done("started", cell, None)
+            done, _ = wait(list(pending), return_when=FIRST_COMPLETED)
+            for fut in done:
+                cell, d = pending.pop(fut)
+                try:
+                    out = fut.result()
+                except Exception as exc:  # the worker process itself died
+                    out = {"ok": False, "seconds": 0.0, "error": f"worker died: {exc}"}
+                retry = submit_done("done", cell, out)
+                if retry:
+                    queue.append((cell, d))
+
+
+def _ray_backend(jobs: list[tuple[Cell, Path]], grid: Grid, workers: int, submit_done: Callable):
+    try:
+        import ray
+    except ImportError as exc:
+        raise ConfigError("the ray backend needs Ray: pip install 'velm[ray]'") from exc
+    started_here = False
+    if not ray.is_initialized():
+        if grid.ray_address:
+            ray.init(address=grid.ray_address, log_to_driver=False)
+        else:
+            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+            started_here = True
+    try:
+        remote = ray.remote(num_cpus=1, max_retries=0)(_run_cell)
+        pending: dict[Any, tuple[Cell, Path]] = {}
+        queue = list(jobs)
+        while queue or pending:
+            while queue:
+                cell, d = queue.pop(0)
+                pending[remote.remote(_cell_dict(cell), str(d))] = (cell, d)
+                submit_done("started", cell, None)
+            ready, _ = ray.wait(list(pending), num_returns=1)
+            for ref in ready:
+                cell, d = pending.pop(ref)
+                try:
+                    out = ray.get(ref)
+                except Exception as exc:  # the task's worker died
+                    out = {"ok": False, "seconds": 0.0, "error": f"ray task failed: {exc}"}
+                if submit_done("done", cell, out):
+                    queue.append((cell, d))
+    finally:
+        if started_here:
+            ray.shutdown()
+
+
+def _cell_dict(cell: Cell) -> dict:
+    return {"benchmark": cell.benchmark, "method": cell.method, "seed": cell.seed, "preset": cell.preset,
+            "overrides": dict(cell.overrides)}
+
+
+def run(grid: Grid | str | Path | dict, out: str | Path = "experiments", *, backend: str | None = None,
+        workers: int | None = None, progress: ProgressFn | None = None) -> ExperimentResult:
+    """Run every unfinished cell of ``grid`` into ``out/<grid name>`` and return the outcomes.
+
+    Running the same grid into the same directory again resumes it: finished cells are skipped.
+    """
+    if isinstance(grid, (str, Path)):
+        grid = load_grid(grid)
+    elif isinstance(grid, dict):
+        grid = grid_from_dict(grid)
+    backend = backend or grid.backend
+    workers = workers or grid.workers or max(1, os.cpu_count() or 1)
+    root = Path(out) / grid.name
+    (root / "cells").mkdir(parents=True, exist_ok=True)
+    saved = root / "grid.json"
+    if saved.exists():
+        old = json.loads(saved.read_text())
+        if old["benchmarks"] != list(grid.benchmarks) or old["methods"] != list(grid.methods) or \
+                old["preset"] != grid.preset or old["overrides"] != dict(grid.overrides):
+            log.warning("the grid in %s changed since it was first run; finished cells keep their old settings", root)
+    saved.write_text(json.dumps(grid.to_dict(), indent=2))
+    notify = progress or (lambda e: None)
+    t0 = time.perf_counter()
+    outcomes: dict[str, CellOutcome] = {}
+    jobs = []
+    for cell in grid.cells():
+        d = root / "cells" / cell.id
+        if cell_finished(d):
+            outcomes[cell.id] = CellOutcome(cell.id, "skipped (already finished)", 0, 0.0)
+        else:
+            jobs.append((cell, d))
+    total = len(grid.cells())
+    counts = {"done": sum(1 for o in outcomes.values()), "running": 0, "failed": 0}
+    attempts: dict[str, int] = {}
+    cell_seconds: list[float] = []
+
+    def submit_done(kind: str, cell: Cell, out: dict | None) -> bool:
+        if kind == "started":
+            attempts[cell.id] = attempts.get(cell.id, 0) + 1
+            counts["running"] += 1
+            notify({"kind": "started", "cell": cell.id, "total": total, **counts})
+            return False
+        counts["running"] -= 1
+        assert out is not None
+        if out["ok"]:
+            counts["done"] += 1
+            cell_seconds.append(out["seconds"])
+            outcomes[cell.id] = CellOutcome(cell.id, "finished", attempts[cell.id], out["seconds"])
+            retry = False
+        elif attempts[cell.id] <= grid.retries:
+            log.warning("cell %s failed (attempt %d), retrying: %s", cell.id, attempts[cell.id], out["error"])
+            retry = True
+        else:
+            counts["failed"] += 1
+            outcomes[cell.id] = CellOutcome(cell.id, "failed", attempts[cell.id], out["seconds"], out["error"])
+            retry = False
+        _write_status(root, outcomes)
+        left = total - counts["done"] - counts["failed"]
+        mean = sum(cell_seconds) / len(cell_seconds) if cell_seconds else None
+        eta = mean * left / max(1, workers) if mean is not None else None
+        notify({"kind": "done", "cell": cell.id, "ok": out["ok"], "retry": retry, "total": total,
+                "eta_seconds": eta, **counts})
+        return retry
+
+    if jobs:
+        if backend == "local":
+            _local_backend(jobs, min(workers, len(jobs)), submit_done)
+        elif backend == "ray":
+            _ray_backend(jobs, grid, workers, submit_done)
+        else:
+            raise ConfigError(f"unknown backend {backend!r}: use 'local' or 'ray'")
+    _write_status(root, outcomes)
+    ordered = [outcomes[c.id] for c in grid.cells() if c.id in outcomes]
+    return ExperimentResult(root, grid, ordered, time.perf_counter() - t0)
