@@ -158,8 +158,8 @@ def _tokenise(text: str, error: Callable[[str, int], Exception]) -> list[_Tok]:
                 "&": "use 'and'",
                 "|": "use 'or'",
                 "!": "use 'not'",
-                "=": "use '==' or '<='",
-                "!=": "write it with 'not' and '=='",
+                "=": "use '<=' or '>=' (or '==' inside a where() condition)",
+                "!=": "write a band such as 'x <= a or x >= b'",
             }[tok]
             raise error(f"unsupported operator {tok!r}: {hint}", i)
         elif kind == "name" and tok in _KEYWORDS:
