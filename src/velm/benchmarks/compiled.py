@@ -78,8 +78,14 @@ class RewardFunction:
         self.flags = np.zeros((0,) + (len(self._flag_fns),))
         self.reset()
 
-    def reset(self, batch_shape: tuple[int, ...] = ()) -> None:
-        self.flags = np.zeros(tuple(batch_shape) + (len(self._flag_fns),))
+    def reset(self, batch_shape: tuple[int, ...] = (), mask: np.ndarray | None = None) -> None:
+        """Start new episodes: all of them, or only the rows selected by the boolean ``mask`` (of
+        ``batch_shape``) when the batch shape is unchanged."""
+        shape = tuple(batch_shape) + (len(self._flag_fns),)
+        if mask is not None and self.flags.shape == shape:
+            self.flags[np.asarray(mask, dtype=bool)] = 0.0
+        else:
+            self.flags = np.zeros(shape)
 
     def __call__(self, prev_s: np.ndarray, a: np.ndarray, next_s: np.ndarray, cost: np.ndarray) -> np.ndarray:
         prev_s, a, next_s = (np.asarray(x, dtype=float) for x in (prev_s, a, next_s))

@@ -36,8 +36,9 @@ class SymbolicModel:
     """Next-state expressions ``s'_i = f_i(s, a)`` with a per-state error bound ``eps``.
 
     ``delta`` and ``confidence`` state the residual risk: with probability at least ``confidence`` over the
-    held-out data, a fresh transition falls outside ``F`` in a given dimension with probability at most
-    ``delta`` (see :mod:`velm.model.bound`). ``meta`` holds anything else worth saving (backend, fit time).
+    held-out data, a fresh transition falls outside ``F`` (in any dimension) with probability at most
+    ``delta`` -- the per-step delta_M of Theorem 1 (see :mod:`velm.model.bound`). ``meta`` holds anything
+    else worth saving (backend, fit time, per-dimension delta).
     """
 
     state_names: Sequence[str]
@@ -114,7 +115,12 @@ class SymbolicModel:
         """The equations as a person reads them, one line per state variable."""
         lines = []
         for name, e, eps in zip(self.state_names, self.exprs, self.eps):
-            shown = sympy.sstr(sympy.N(e, 4))
+            # sympy.N leaves rationals inside function arguments alone (sin(21715109*x/50000000)): round them too
+            inner = e.replace(
+                lambda x: isinstance(x, (sympy.sin, sympy.cos, sympy.tan, sympy.exp, sympy.log, sympy.tanh)),
+                lambda f: f.func(*[sympy.N(a, 4) for a in f.args]),
+            )
+            shown = sympy.sstr(sympy.N(inner, 4))
             lines.append(f"{name}' = {shown}" + (f"  ± {eps:.3g}" if eps > 0 else ""))
         return "\n".join(lines)
 
