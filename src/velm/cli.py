@@ -213,6 +213,47 @@ def report_cmd(path: str = typer.Argument(..., help="An experiment directory."))
     console.print(out.read_text())
 
 
+@bench_app.command("model")
+def bench_model(
+    benchmarks: list[str] = typer.Argument(None, help="Benchmark names (default: all ten)."),
+    backend: str = typer.Option("both", help="sparse | operon | both"),
+    episodes: int = typer.Option(4, help="Random episodes of data, as the paper does."),
+    seed: int = typer.Option(0),
+    operon_preset: str = typer.Option("default", help="default | medium | test"),
+) -> None:
+    """Model learning: seconds to fit, held-out NRMSE, eps, delta_M, expression size, open-loop error."""
+    from velm.model.bench import bench_rows, format_rows
+    from velm.model.config import LearnConfig, OperonConfig
+
+    presets = {"default": OperonConfig, "medium": OperonConfig.medium_preset, "test": OperonConfig.test_preset}
+    if operon_preset not in presets or backend not in ("sparse", "operon", "both"):
+        _fail(VelmError("--backend is sparse|operon|both and --operon-preset default|medium|test"))
+    backends = ("sparse", "operon") if backend == "both" else (backend,)
+    try:
+        rows = bench_rows(benchmarks or None, backends, episodes, seed, LearnConfig(operon=presets[operon_preset]()))
+    except VelmError as exc:
+        _fail(exc)
+    console.print(format_rows(rows), markup=False)
+
+
+@bench_app.command("reach")
+def bench_reach(
+    benchmarks: list[str] = typer.Argument(None, help="Benchmark names (default: all ten)."),
+    orders: str = typer.Option("3,4,5", help="Taylor-model orders, comma-separated."),
+    repeats: int = typer.Option(3, help="Timing repeats (the median is reported)."),
+    mc_points: int = typer.Option(10_000, help="Monte-Carlo initial points for the hull."),
+) -> None:
+    """Reachability: ms per call, ms per controller in a batch of 21, enclosure / Monte-Carlo hull widths."""
+    from velm.reach.bench import bench_rows, format_table
+
+    try:
+        ks = [int(k) for k in orders.split(",") if k.strip()]
+        rows = bench_rows(benchmarks or None, ks, repeats=repeats, mc_points=mc_points)
+    except (VelmError, ValueError) as exc:
+        _fail(exc)
+    console.print(format_table(rows), markup=False)
+
+
 def _print_rows(title: str, rows: list[dict]) -> None:
     table = Table(title=title)
     if not rows:
