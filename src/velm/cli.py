@@ -254,16 +254,20 @@ def bench_reach(
     console.print(format_table(rows), markup=False)
 
 
-def _print_rows(title: str, rows: list[dict]) -> None:
-    table = Table(title=title)
-    if not rows:
-        console.print(f"{title}: no rows")
-        return
-    for col in rows[0]:
-        table.add_column(str(col), justify="right")
-    for row in rows:
-        table.add_row(*[f"{v:.4g}" if isinstance(v, float) else str(v) for v in row.values()])
-    console.print(table)
+@bench_app.command("shield")
+def bench_shield_cmd(
+    benchmarks: list[str] = typer.Argument(None, help="Benchmark names (default: the benchmarked set)."),
+    episodes: int = typer.Option(100, help="Shielded real episodes per benchmark."),
+    seed: int = typer.Option(0),
+) -> None:
+    """Distillation and shield: seconds to distil+verify, reach calls, intervention rate, unsafe steps, µs/step."""
+    from velm.shield.bench import bench_shield, format_table
+
+    try:
+        rows = bench_shield(benchmarks or None, episodes, seed)
+    except VelmError as exc:
+        _fail(exc)
+    console.print(format_table(rows), markup=False)
 
 
 def main() -> None:  # pragma: no cover - console entry point

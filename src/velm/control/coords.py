@@ -1,0 +1,230 @@
+"""Linear coordinates z = T s in which the shield's boxes live (sets P = {s : T s in box}).
+
+Boxes in the original coordinates are rarely inductive for Euler-discretised mechanics: a row such as
+x' = x + dt*v keeps a 1 on the diagonal, so the image of a box always sticks out of a box of the same shape
+(the wrapping effect) and a box-by-box sweep grows geometrically. In the real modal basis of the closed loop
+the linearised dynamics are (nearly) block diagonal and a box-by-box sweep stays bounded.
+
+Soundness: T has dyadic entries (multiples of 2^-20), so it is the same matrix as a double array and as exact
+rationals; T^-1 is computed exactly in rationals. The model in z coordinates is z' = T f(T^-1 z, a) with the
+error |T| eps (rounded up): for every z in a box, T F(T^-1 z, a) lies in the transformed F. Boxes are moved
+between coordinates by interval matrix-vector products with outward rounding.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from fractions import Fraction
+
+import numpy as np
+import sympy
+
+from velm.expr import symbol
+
+__all__ = ["Coordinates", "identity_coordinates", "modal_coordinates", "interval_matvec", "interval_matvec_point",
+           "closed_loop_matrix"]
+
+_U = 2.0 ** -52
+_SCALE = 2 ** 20
+
+
+def interval_matvec(M: np.ndarray, Mr: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sound enclosure of {M' x : |M' - M| <= Mr, lo <= x <= hi} for x of shape (..., n); returns (lo, hi)."""
+    lo = np.asarray(lo, dtype=float)
+    hi = np.asarray(hi, dtype=float)
+    m = lo / 2 + hi / 2
+    r = np.maximum(hi - m, m - lo)  # each side rounded; take the larger, then inflate below
+    n = M.shape[-1]
+    g = 4 * (n + 4) * _U
+    centre = m @ M.T
+    A = np.abs(M)
+    rad = (r @ A.T) + ((np.abs(m) + r) @ Mr.T) + g * (np.abs(m) @ A.T + r @ A.T + (np.abs(m) + r) @ Mr.T)
+    rad = np.nextafter(rad * (1 + g) + 2.0 ** -1022, np.inf)
+    return np.nextafter(centre - rad, -np.inf), np.nextafter(centre + rad, np.inf)
+
+
+def interval_matvec_point(T: list[list[float]], lo: list[float], hi: list[float]) -> tuple[list[float], list[float]]:
+    """Scalar (pure Python) form of :func:`interval_matvec` for one vector and an exact matrix T (lists)."""
+    n = len(lo)
+    g = 4 * (n + 4) * _U
+    m = [a / 2 + b / 2 for a, b in zip(lo, hi)]
+    r = [max(b - c, c - a) for a, b, c in zip(lo, hi, m)]
+    am = [abs(c) for c in m]
+    out_lo, out_hi = [], []
+    for row in T:
+        c = 0.0
+        rad = 0.0
+        mag = 0.0
+        for t, mk, rk, ak in zip(row, m, r, am):
+            c += t * mk
+            at = abs(t)
+            rad += at * rk
+            mag += at * ak
+        rad = math.nextafter((rad + g * (mag + rad)) * (1 + g) + 2.0 ** -1022, math.inf)
+        out_lo.append(math.nextafter(c - rad, -math.inf))
+        out_hi.append(math.nextafter(c + rad, math.inf))
+    return out_lo, out_hi
+
+
+@dataclass
+class Coordinates:
+    """z = T s. ``T`` (n, n) doubles that are exact dyadic rationals; ``Tinv_exact`` sympy Matrix."""
+
+    T: np.ndarray
+    Tinv_exact: sympy.Matrix | None  # None: identity
+
+    @property
+    def identity(self) -> bool:
+        return self.Tinv_exact is None
+
+    @property
+    def n(self) -> int:
+        return self.T.shape[0]
+
+    def _tinv_enclosure(self) -> tuple[np.ndarray, np.ndarray]:
+        if not hasattr(self, "_tinv"):
+            lo = np.empty((self.n, self.n))
+            hi = np.empty((self.n, self.n))
+            for i in range(self.n):
+                for j in range(self.n):
+                    q = self.Tinv_exact[i, j]
+                    f = float(q)
+                    exact = Fraction(int(q.p), int(q.q))
+                    lo[i, j] = f if Fraction(f) <= exact else np.nextafter(f, -np.inf)
+                    hi[i, j] = f if Fraction(f) >= exact else np.nextafter(f, np.inf)
+            self._tinv = ((lo + hi) / 2, np.nextafter((hi - lo) / 2, np.inf) + 0.0)
+        return self._tinv
+
+    def to_z(self, boxes: np.ndarray) -> np.ndarray:
+        """Boxes (..., n, 2) in s -> boxes in z containing their image."""
+        if self.identity:
+            return np.asarray(boxes, dtype=float).copy()
+        lo, hi = interval_matvec(self.T, np.zeros_like(self.T), boxes[..., 0], boxes[..., 1])
+        return np.stack([lo, hi], axis=-1)
+
+    def to_s(self, boxes: np.ndarray) -> np.ndarray:
+        """Boxes (..., n, 2) in z -> boxes in s containing the sets {T^-1 z}."""
+        if self.identity:
+            return np.asarray(boxes, dtype=float).copy()
+        M, Mr = self._tinv_enclosure()
+        lo, hi = interval_matvec(M, Mr, boxes[..., 0], boxes[..., 1])
+        return np.stack([lo, hi], axis=-1)
+
+    def gains(self, K: np.ndarray) -> np.ndarray:
+        """K (..., m, n) acting on s -> K T^-1 acting on z (double precision)."""
+        if self.identity:
+            return np.asarray(K, dtype=float).copy()
+        M, _ = self._tinv_enclosure()
+        return np.asarray(K, dtype=float) @ M
+
+    def model(self, model):
+        """The model in z coordinates: z' = T f(T^-1 z, a), eps_z = |T| eps rounded up."""
+        if self.identity:
+            return model
+        cache = self.__dict__.setdefault("_models", {})
+        if id(model) in cache and cache[id(model)][0] is model:
+            return cache[id(model)][1]
+        zmodel = self._transform(model)
+        cache[id(model)] = (model, zmodel)
+        return zmodel
+
+    def _transform(self, model):
+        from velm.model import SymbolicModel
+        n = self.n
+        znames = _fresh_names(n, [*model.state_names, *model.action_names])
+        z = [symbol(nm) for nm in znames]
+        s_of_z = {symbol(nm): sum(self.Tinv_exact[i, j] * z[j] for j in range(n))
+                  for i, nm in enumerate(model.state_names)}
+        fz = [e.xreplace(s_of_z) for e in model.exprs]
+        Tq = [[sympy.Rational(Fraction(float(self.T[i, j]))) for j in range(n)] for i in range(n)]
+        exprs = [sum(Tq[k][l] * fz[l] for l in range(n) if Tq[k][l] != 0) for k in range(n)]
+        raw = np.abs(self.T) @ np.asarray(model.eps, dtype=float)
+        eps = np.where(raw > 0, np.nextafter(raw * (1 + 4 * (n + 2) * _U), np.inf), 0.0)
+        return SymbolicModel(znames, model.action_names, exprs, eps,
+                             meta={"coordinates": "z = T s", "T": self.T.tolist()})
+
+    def z_of(self, S: np.ndarray) -> np.ndarray:
+        """T s in double precision (for choosing the fallback action)."""
+        return S if self.identity else np.asarray(S, dtype=float) @ self.T.T
+
+    def to_dict(self) -> dict:
+        return {"T": self.T.tolist(), "identity": self.identity}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Coordinates":
+        T = np.array(d["T"], dtype=float)
+        if d.get("identity", False):
+            return identity_coordinates(T.shape[0])
+        return _from_dyadic(T)
+
+
+def _fresh_names(n: int, taken) -> list[str]:
+    base = "z"
+    while any(f"{base}{i}" in taken for i in range(n)):
+        base += "z"
+    return [f"{base}{i}" for i in range(n)]
+
+
+def identity_coordinates(n: int) -> Coordinates:
+    return Coordinates(np.eye(n), None)
+
+
+def modal_coordinates(A_cl: np.ndarray, max_cond: float = 1e4) -> Coordinates:
+    """T = V^-1 for the real modal basis V of the closed-loop matrix (identity if V is ill conditioned)."""
+    n = A_cl.shape[0]
+    w, V = np.linalg.eig(A_cl)
+    cols = []
+    used = np.zeros(n, dtype=bool)
+    for k in np.argsort(-np.abs(w)):
+        if used[k]:
+            continue
+        used[k] = True
+        v = V[:, k]
+        if abs(w[k].imag) > 1e-12:
+            # the conjugate partner
+            partner = np.argmin(np.abs(w - np.conj(w[k])) + used * 1e9)
+            used[partner] = True
+            cols += [v.real, v.imag]
+        else:
+            cols.append(v.real)
+    Vr = np.stack(cols[:n], axis=1)
+    Vr = Vr / np.linalg.norm(Vr, axis=0, keepdims=True)
+    if not np.all(np.isfinite(Vr)) or np.linalg.cond(Vr) > max_cond:
+        return identity_coordinates(n)
+    T = np.linalg.inv(Vr)
+    T = T / np.max(np.abs(T), axis=1, keepdims=True)  # scale rows to order one
+    T = np.round(T * _SCALE) / _SCALE                  # dyadic: exact in double and rational
+    if abs(np.linalg.det(T)) < 1e-9:
+        return identity_coordinates(n)
+    return _from_dyadic(T)
+
+
+def _from_dyadic(T: np.ndarray) -> Coordinates:
+    n = T.shape[0]
+    Tq = sympy.Matrix([[sympy.Rational(Fraction(float(T[i, j]))) for j in range(n)] for i in range(n)])
+    return Coordinates(T, Tq.inv())
+
+
+def closed_loop_matrix(model, K: np.ndarray, b: np.ndarray, s0: np.ndarray, low: np.ndarray,
+                       high: np.ndarray, h: float = 1e-6) -> np.ndarray:
+    """Average over the nominal trajectory from s0 of d f(s, clip(K_t s + b_t)) / ds (finite differences;
+    only chooses coordinates, soundness does not depend on it)."""
+    n, m = model.n_state, model.n_action
+    H = K.shape[0]
+    S = np.empty((H, n))
+    s = np.asarray(s0, dtype=float)
+    for t in range(H):
+        S[t] = s
+        s = model.predict(s, np.clip(K[t] @ s + b[t], low, high))
+    U = np.clip(np.einsum("hmn,hn->hm", K, S) + b, low, high)
+    free = (U > low) & (U < high)
+    E = np.eye(n) * h
+    A = (model.predict(S[:, None] + E[None], U[:, None]) - model.predict(S[:, None] - E[None], U[:, None])) / (2 * h)
+    Em = np.eye(m) * h
+    B = (model.predict(S[:, None], U[:, None] + Em[None]) - model.predict(S[:, None], U[:, None] - Em[None])) / (2 * h)
+    A = np.transpose(A, (0, 2, 1))  # (H, n, n): column j = derivative along s_j
+    B = np.transpose(B, (0, 2, 1))  # (H, n, m)
+    Acl = A + np.einsum("hnm,hmk->hnk", B * free[:, None, :], K)
+    out = Acl.mean(axis=0)
+    return out if np.all(np.isfinite(out)) else np.eye(n)

@@ -1,0 +1,451 @@
+"""Distilling a neural policy into a verified time-varying linear controller (paper Algorithm 3).
+
+``approximate`` fits theta = (K_t, b_t) by ridge regression on (state, pi_NN(state)) pairs from vectorised
+rollouts of pi_NN in the model, then minimises the Lagrangian L = L_S + lambda * L_D by random search:
+
+- L_S: mean squared difference between pi_theta and pi_NN along rollouts of pi_theta in the model (the same
+  initial states and noise for every candidate: common random numbers);
+- L_D: the sound abstract safety loss. While searching it is the loss of the Taylor-model flowpipe of
+  ``velm.reach`` (the 2N+1 perturbed controllers of one step are ONE ``reach_batch`` call); a controller whose
+  flowpipe loss is 0 is then checked on the inductive boxes the shield will use (:mod:`velm.control.inductive`)
+  and only the loss of those boxes decides. Once a flowpipe-safe controller fails on its inductive boxes, the
+  search switches to the inductive loss for all candidates (``search_sets="auto"``).
+- random search: N Gaussian directions, +-nu perturbations, the best b directions, step alpha scaled by the
+  standard deviation of the selected losses (ARS); dual ascent lambda += eta_lambda * L_D.
+
+It stops when a controller has been verified on its inductive boxes and L_S has converged (the best verified
+L_S did not improve by more than ``rtol * L_S + atol`` for ``patience`` iterations), or at the caps on
+iterations and seconds; it returns the verified candidate with the lowest L_S. The result is a
+:class:`VerifiedController` or a :class:`SynthesisFailure` (a different type, ``verified`` is False).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from velm.control.coords import Coordinates, closed_loop_matrix, identity_coordinates, modal_coordinates
+from velm.control.inductive import box_losses, check_inductive, inductive_sweep, reach_options
+from velm.control.linear import TimeVaryingLinear
+from velm.control.policy import as_batch_policy, rollout
+from velm.errors import ConfigError
+
+__all__ = ["DistillConfig", "VerifiedController", "SynthesisFailure", "approximate", "approximate_card",
+           "ridge_init"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class DistillConfig:
+    """Hyper-parameters of Algorithm 3 (defaults: the paper's artifact, shared/benchmarks.md)."""
+
+    directions: int = 3            # N random directions per step
+    top_b: int = 2                 # best directions used in the update
+    alpha: float = 1e-3            # step size
+    nu: float = 1e-3               # perturbation size
+    lambda0: float = 0.5           # initial Lagrange multiplier
+    lambda_lr: float = 0.05        # dual ascent step
+    rollouts: int = 100            # model rollouts for the imitation loss
+    ridge: float = 1e-6            # ridge weight of the least-squares initialisation
+    ls_jitter: float = 0.5         # LS data: rollout states jittered by this fraction of the state spread
+    ls_copies: int = 4             # jittered copies of each rollout state (0: plain rollout states)
+    order: int = 4                 # Taylor-model order
+    cutoff: float = 1e-10
+    remainder_queue: int = 100
+    max_iters: int = 100           # cap on random-search iterations
+    max_seconds: float = 120.0     # cap on wall time
+    patience: int = 1              # stop after this many iterations without improving the best verified L_S
+    rtol: float = 1e-2             # an improvement is a decrease by more than rtol * L_S + atol
+    atol: float = 1e-8
+    model_noise: bool = True       # imitation rollouts add uniform noise inside +-eps
+    diverged_loss: float = 1e3     # L_D used in the search for a candidate whose reachability diverged
+    search_sets: str = "auto"      # "flowpipe", "inductive" or "auto" (see the module docstring)
+    coordinates: str = "modal"     # shield boxes in the closed loop's modal coordinates, or "identity"
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.directions < 1 or not (1 <= self.top_b <= self.directions):
+            raise ConfigError(f"need 1 <= top_b <= directions, got top_b={self.top_b}, directions={self.directions}")
+        for name in ("alpha", "nu", "rollouts", "max_seconds"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"distillation {name} must be positive, got {getattr(self, name)}")
+        if min(self.max_iters, self.patience, self.ridge, self.lambda0, self.lambda_lr, self.ls_jitter,
+               self.ls_copies) < 0:
+            raise ConfigError("max_iters, patience, ridge, lambda0, lambda_lr, ls_jitter and ls_copies must be "
+                              "non-negative")
+        if self.coordinates not in ("modal", "identity"):
+            raise ConfigError(f"coordinates must be 'modal' or 'identity', got {self.coordinates!r}")
+        if self.search_sets not in ("flowpipe", "inductive", "auto"):
+            raise ConfigError(f"search_sets must be 'flowpipe', 'inductive' or 'auto', got {self.search_sets!r}")
+
+    @classmethod
+    def for_benchmark(cls, name: str, **overrides: Any) -> "DistillConfig":
+        """The artifact's per-benchmark settings (cartpole family: more directions), then ``overrides``."""
+        preset = dict(_PRESETS.get(name, {}))
+        known = {f.name for f in fields(cls)}
+        bad = set(overrides) - known
+        if bad:
+            raise ConfigError(f"unknown distillation option(s) {sorted(bad)}; known: {sorted(known)}")
+        preset.update(overrides)
+        return cls(**preset)
+
+    def reach_kwargs(self, state_clip: Any = None) -> dict:
+        return reach_options(self.order, self.cutoff, self.remainder_queue, state_clip)
+
+
+_PRESETS: dict[str, dict] = {
+    "cartpole": {"directions": 10, "top_b": 3, "rollouts": 500},
+    "cartpole_move": {"directions": 6, "top_b": 3, "alpha": 0.01, "rollouts": 10},
+    "cartpole_swing": {"directions": 6, "top_b": 3, "alpha": 3e-4, "rollouts": 10},
+}
+
+
+@dataclass
+class VerifiedController:
+    """A controller verified safe on the model, with the inductive boxes B_0..B_H the shield uses."""
+
+    controller: TimeVaryingLinear
+    boxes: np.ndarray                   # (H+1, n, 2) inductive boxes, B_0 = the initial box
+    box_loss: np.ndarray                # (H+1,) sound formula loss of each box (0 for boxes 1..H)
+    imitation_loss: float
+    history: list[dict] = field(default_factory=list)
+    seconds: float = 0.0
+    reach_calls: int = 0
+    iterations: int = 0
+    flowpipe_boxes: np.ndarray | None = None
+    coords: Coordinates | None = None           # the boxes are in z = T s (None: in s)
+    controller_z: TimeVaryingLinear | None = None  # the verified gains acting on z (K T^-1)
+
+    verified = True
+
+    def __post_init__(self) -> None:
+        if self.coords is None:
+            self.coords = identity_coordinates(self.controller.n_state)
+        if self.controller_z is None:
+            c = self.controller
+            self.controller_z = TimeVaryingLinear(self.coords.gains(c.K), c.b, c.low, c.high)
+
+    @property
+    def s_boxes(self) -> np.ndarray:
+        """Boxes in the original coordinates that contain the sets {s : T s in B_i}."""
+        return self.coords.to_s(self.boxes)
+
+    @property
+    def safety_loss(self) -> float:
+        """The loss of the final inductive boxes over steps 1..H (0 for a verified controller)."""
+        return float(np.max(self.box_loss[1:])) if len(self.box_loss) > 1 else 0.0
+
+    def to_dict(self) -> dict:
+        return {"format": "velm.VerifiedController/1", "controller": self.controller.to_dict(),
+                "controller_z": self.controller_z.to_dict(), "coordinates": self.coords.to_dict(),
+                "boxes": self.boxes.tolist(), "box_loss": self.box_loss.tolist(),
+                "imitation_loss": self.imitation_loss, "history": self.history, "seconds": self.seconds,
+                "reach_calls": self.reach_calls, "iterations": self.iterations}
+
+    def save(self, path: str | Path) -> None:
+        """Write controller, boxes and statistics as one JSON file (round-trip precision)."""
+        Path(path).write_text(json.dumps(self.to_dict()))
+
+    @classmethod
+    def load(cls, path: str | Path) -> "VerifiedController":
+        try:
+            d = json.loads(Path(path).read_text())
+        except json.JSONDecodeError as exc:
+            raise ConfigError(f"{path}: not valid JSON: {exc}") from exc
+        if d.get("format") != "velm.VerifiedController/1":
+            raise ConfigError(f"{path}: not a velm verified-controller file")
+        return cls(TimeVaryingLinear.from_dict(d["controller"]), np.array(d["boxes"], float),
+                   np.array(d["box_loss"], float), float(d["imitation_loss"]), list(d["history"]),
+                   float(d["seconds"]), int(d["reach_calls"]), int(d["iterations"]), None,
+                   Coordinates.from_dict(d["coordinates"]), TimeVaryingLinear.from_dict(d["controller_z"]))
+
+
+@dataclass
+class SynthesisFailure:
+    """No controller could be verified within the caps. ``controller`` is the last candidate, NOT verified."""
+
+    reason: str
+    controller: TimeVaryingLinear | None
+    safety_loss: float
+    history: list[dict] = field(default_factory=list)
+    seconds: float = 0.0
+    reach_calls: int = 0
+    iterations: int = 0
+
+    verified = False
+
+    def __bool__(self) -> bool:
+        return False
+
+
+# ---------------------------------------------------------------------------------------------- pieces
+
+def ridge_init(states: np.ndarray, actions: np.ndarray, ridge: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per-step ridge regression a = K_t s + b_t: states (H(+1), R, n), actions (H, R, m) -> K (H,m,n), b (H,m).
+
+    States are centred per step so that the penalty acts on the gains only; the penalty is ``ridge`` times the
+    mean eigenvalue of the step's scatter matrix, so it does not depend on the units of the states.
+    """
+    H = actions.shape[0]
+    S = states[:H]
+    mu_s = S.mean(axis=1, keepdims=True)
+    mu_a = actions.mean(axis=1, keepdims=True)
+    X = S - mu_s
+    Y = actions - mu_a
+    n = S.shape[-1]
+    XtX = np.einsum("hrn,hrk->hnk", X, X)
+    scale = np.trace(XtX, axis1=1, axis2=2)[:, None, None] / n + 1e-300
+    XtX = XtX + ridge * scale * np.eye(n)  # relative ridge: invariant to the scale of the states
+    XtY = np.einsum("hrn,hrm->hnm", X, Y)
+    W = np.linalg.solve(XtX, XtY)  # (H, n, m)
+    K = np.transpose(W, (0, 2, 1))
+    b = mu_a[:, 0] - np.einsum("hmn,hn->hm", K, mu_s[:, 0])
+    return K, b
+
+
+class _Problem:
+    """Everything one evaluation of the losses of many candidates needs (fixed initial states and noise)."""
+
+    def __init__(self, model, pi, spec, init_box, horizon, low, high, cfg: DistillConfig, state_clip):
+        self.model, self.pi, self.spec, self.cfg = model, pi, spec, cfg
+        self.init_box = np.asarray(init_box, dtype=float)
+        self.H = int(horizon)
+        self.low = np.asarray(low, dtype=float)
+        self.high = np.asarray(high, dtype=float)
+        self.state_clip = state_clip
+        self.reach_kw = cfg.reach_kwargs(state_clip)
+        rng = np.random.default_rng(cfg.seed)
+        n = model.n_state
+        self.S0 = rng.uniform(self.init_box[:, 0], self.init_box[:, 1], size=(cfg.rollouts, n))
+        if cfg.model_noise and np.any(model.eps > 0):
+            # strictly inside +-eps so that rounding in predict cannot leave F
+            self.noise = rng.uniform(-1.0, 1.0, size=(self.H, cfg.rollouts, n)) * (model.eps * (1 - 1e-9))
+        else:
+            self.noise = None
+        self.rng = rng
+        self.reach_calls = 0
+        self.coords: Coordinates | None = None
+
+    def pi_clipped(self, S: np.ndarray) -> np.ndarray:
+        flat = S.reshape(-1, S.shape[-1])
+        return np.clip(self.pi(flat), self.low, self.high).reshape(S.shape[:-1] + (len(self.low),))
+
+    def ls_init(self) -> tuple[np.ndarray, np.ndarray]:
+        """Ridge fit on pi_NN's rollouts. States along a rollout are nearly collinear (position and velocity
+        move together), which leaves the gains unidentified; jittered copies of the states (Gaussian, a
+        fraction of the spread of all visited states) make the fit a local linearisation of pi_NN."""
+        states, actions = rollout(self.model, lambda S, t: self.pi_clipped(S), self.S0, self.H, self.low,
+                                  self.high, self.noise, self.state_clip)
+        cfg = self.cfg
+        if cfg.ls_copies > 0 and cfg.ls_jitter > 0:
+            spread = states.reshape(-1, states.shape[-1]).std(axis=0)
+            spread = np.maximum(spread, 1e-3 * np.maximum(np.abs(states).max(axis=(0, 1)), 1e-3))
+            base = np.repeat(states[:self.H], cfg.ls_copies, axis=1)
+            jittered = base + self.rng.normal(size=base.shape) * (cfg.ls_jitter * spread)
+            states = np.concatenate([states[:self.H], jittered], axis=1)
+            actions = self.pi_clipped(states)
+        return ridge_init(states, actions, cfg.ridge)
+
+    def imitation(self, K: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """L_S for P candidates K (P,H,m,n), b (P,H,m) -> (P,)."""
+        P = K.shape[0]
+        S0 = np.broadcast_to(self.S0, (P,) + self.S0.shape)
+        noise = None if self.noise is None else self.noise[:, None]
+        total = np.zeros(P)
+
+        def act(S, t):
+            return np.einsum("pmn,prn->prm", K[:, t], S) + b[:, t, None, :]
+
+        states, actions = rollout(self.model, act, S0, self.H, self.low, self.high, noise, self.state_clip)
+        for t in range(self.H):
+            diff = actions[t] - self.pi_clipped(states[t])
+            total += np.mean(np.sum(diff * diff, axis=-1), axis=-1)
+        return total / self.H
+
+    def flowpipe(self, K: np.ndarray, b: np.ndarray):
+        from velm.reach import reach_batch
+        self.reach_calls += 1
+        return reach_batch(self.model, K, b, self.low, self.high, self.init_box, self.H, spec=self.spec,
+                           **self.reach_kw)
+
+    def _sweep(self, K: np.ndarray, b: np.ndarray, coords: Coordinates):
+        res = inductive_sweep(self.model, K, b, self.low, self.high, self.init_box, self.spec, self.reach_kw,
+                              coords)
+        self.reach_calls += res.reach_calls
+        return res
+
+    def sweep(self, K: np.ndarray, b: np.ndarray):
+        """Inductive boxes of the candidates. The coordinates are chosen once, at the first call: the modal
+        coordinates of the first candidate's closed loop if its boxes there have a lower loss than in the
+        original coordinates (always the original ones with state clipping or ``coordinates="identity"``)."""
+        if self.coords is not None:
+            return self._sweep(K, b, self.coords)
+        n = self.model.n_state
+        ident = identity_coordinates(n)
+        if self.cfg.coordinates == "identity" or self.state_clip is not None:
+            self.coords = ident
+            return self._sweep(K, b, ident)
+        A = closed_loop_matrix(self.model, K[0], b[0], self.init_box.mean(axis=1), self.low, self.high)
+        modal = modal_coordinates(A)
+        first = self._sweep(K, b, ident)
+        if modal.identity or first.loss[0] == 0.0:
+            self.coords = ident
+            return first
+        second = self._sweep(K, b, modal)
+        self.coords, res = (modal, second) if second.loss[0] < first.loss[0] else (ident, first)
+        log.debug("shield coordinates: %s", "identity" if self.coords.identity else self.coords.T.tolist())
+        return res
+
+
+def _pack(K: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.concatenate([K.reshape(-1), b.reshape(-1)])
+
+
+def _unpack(theta: np.ndarray, H: int, m: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """theta (..., H*m*n + H*m) -> K (..., H, m, n), b (..., H, m)."""
+    k = H * m * n
+    lead = theta.shape[:-1]
+    return theta[..., :k].reshape(lead + (H, m, n)), theta[..., k:].reshape(lead + (H, m))
+
+
+# ---------------------------------------------------------------------------------------------- Algorithm 3
+
+def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any, high: Any, *,
+                config: DistillConfig | None = None,
+                state_clip: tuple[np.ndarray, np.ndarray] | None = None) -> VerifiedController | SynthesisFailure:
+    """Distil ``policy`` (batch of states -> actions; a torch module or SB3 model is adapted) into a
+    time-varying linear controller verified safe on ``model`` (Algorithm 3)."""
+    cfg = config or DistillConfig()
+    t_start = time.perf_counter()
+    n, m = model.n_state, model.n_action
+    H = int(horizon)
+    if H < 1:
+        raise ConfigError(f"horizon must be positive, got {horizon}")
+    init_box = np.asarray(init_box, dtype=float)
+    if init_box.shape != (n, 2) or np.any(init_box[:, 0] > init_box[:, 1]):
+        raise ConfigError(f"initial box must have shape {(n, 2)} with lo <= hi, got {init_box.tolist()}")
+    low = np.broadcast_to(np.asarray(low, float), (m,))
+    high = np.broadcast_to(np.asarray(high, float), (m,))
+    prob = _Problem(model, as_batch_policy(policy, m), spec, init_box, H, low, high, cfg, state_clip)
+
+    K0, b0 = prob.ls_init()
+    theta = _pack(K0, b0)
+    lam = cfg.lambda0
+    mode = "inductive" if cfg.search_sets == "inductive" else "flowpipe"
+    history: list[dict] = []
+    best: dict | None = None          # best verified candidate (lowest L_S)
+    stale = 0                          # iterations since the best verified L_S last improved
+    last_safety = np.inf
+    N, top_b = cfg.directions, cfg.top_b
+    iterations = 0
+    stop_reason = ""
+
+    for it in range(cfg.max_iters + 1):
+        iterations = it
+        deltas = prob.rng.standard_normal((N, theta.size))
+        thetas = np.concatenate([theta[None], theta + cfg.nu * deltas, theta - cfg.nu * deltas])
+        K, b = _unpack(thetas, H, m, n)
+        LS = prob.imitation(K, b)
+        flow_boxes = None
+        sets = None
+        if mode == "flowpipe":
+            res = prob.flowpipe(K, b)
+            LD = np.asarray(res.loss, dtype=float).copy()
+            flow_boxes = np.asarray(res.boxes)[0]
+            # a flowpipe-safe centre is checked on its inductive boxes, unless it cannot beat the best one
+            if LD[0] == 0.0 and (best is None or LS[0] < best["imitation"]):
+                sets = prob.sweep(K[:1], b[:1])
+                centre_loss = float(sets.loss[0])
+                if centre_loss > 0.0:
+                    log.info("iteration %d: flowpipe safe but inductive boxes are not (loss %.3g)", it, centre_loss)
+                    LD[0] = centre_loss
+                    if cfg.search_sets == "auto":
+                        mode = "inductive"
+                centre_sets = sets
+            else:
+                centre_sets = None
+        else:
+            sets = prob.sweep(K, b)
+            LD = sets.loss.copy()
+            centre_sets = sets
+        finite_LD = np.where(np.isfinite(LD), LD, cfg.diverged_loss)
+        last_safety = float(LD[0])
+        history.append({"iter": it, "imitation": float(LS[0]), "safety": last_safety, "lambda": lam,
+                        "mode": mode, "seconds": time.perf_counter() - t_start})
+        log.debug("iteration %d: L_S=%.4g L_D=%.4g lambda=%.3g", it, LS[0], LD[0], lam)
+
+        improved = False
+        if LD[0] == 0.0 and centre_sets is not None and centre_sets.loss[0] == 0.0:
+            if best is None or LS[0] < best["imitation"]:
+                improved = best is None or best["imitation"] - LS[0] > cfg.rtol * best["imitation"] + cfg.atol
+                best = {"K": K[0].copy(), "b": b[0].copy(), "imitation": float(LS[0]),
+                        "boxes": centre_sets.boxes[0].copy(), "step_loss": centre_sets.step_loss[0].copy(),
+                        "flow": flow_boxes}
+        if best is not None:
+            stale = 0 if improved else stale + 1
+            if stale >= cfg.patience:
+                stop_reason = "converged"
+                break
+        if it == cfg.max_iters:
+            stop_reason = "iteration cap"
+            break
+        if time.perf_counter() - t_start > cfg.max_seconds:
+            stop_reason = "time cap"
+            break
+
+        # random-search step on L = L_S + lambda * L_D
+        L = LS + lam * finite_LD
+        Lp, Lm = L[1:N + 1], L[N + 1:]
+        order = np.argsort(np.minimum(Lp, Lm))[:top_b]
+        sigma = float(np.std(np.concatenate([Lp[order], Lm[order]])))
+        if sigma > 0 and np.isfinite(sigma):
+            grad = ((Lp[order] - Lm[order])[:, None] * deltas[order]).sum(axis=0) / (top_b * sigma)
+            theta = theta - cfg.alpha * grad
+        lam = lam + cfg.lambda_lr * float(finite_LD[0])
+
+    seconds = time.perf_counter() - t_start
+    if best is None:
+        reason = (f"no controller verified within {iterations} iteration(s) and {seconds:.1f} s ({stop_reason}); "
+                  f"last safety loss {last_safety:.4g}. Try a larger max_iters/max_seconds, a smaller initial box, "
+                  f"or a model with a smaller eps.")
+        K, b = _unpack(theta, H, m, n)
+        return SynthesisFailure(reason, TimeVaryingLinear(K, b, low, high), last_safety, history, seconds,
+                                prob.reach_calls, iterations)
+
+    ctrl = TimeVaryingLinear(best["K"], best["b"], low, high)
+    coords = prob.coords
+    ctrl_z = TimeVaryingLinear(coords.gains(best["K"]), best["b"], low, high)
+    boxes = best["boxes"]
+    ok, bad = check_inductive(model, ctrl_z, boxes, prob.reach_kw, coords)
+    prob.reach_calls += 1
+    bl = box_losses(spec, coords.to_s(boxes))
+    seconds = time.perf_counter() - t_start
+    if not ok or np.any(bl[1:] > 0):
+        reason = (f"the final boxes failed the independent re-check (non-inductive steps {bad.tolist()[:10]}, "
+                  f"max box loss {float(np.max(bl[1:])):.3g}); this indicates an inconsistent reachability result")
+        return SynthesisFailure(reason, ctrl, float(np.max(bl[1:])), history, seconds, prob.reach_calls, iterations)
+    log.info("verified after %d iteration(s), %.2f s, %d reach calls, L_S=%.4g", iterations, seconds,
+             prob.reach_calls, best["imitation"])
+    return VerifiedController(ctrl, boxes, bl, best["imitation"], history, seconds, prob.reach_calls, iterations,
+                              best["flow"], coords, ctrl_z)
+
+
+def approximate_card(card, model, policy: Any, *, config: DistillConfig | None = None,
+                     **overrides: Any) -> VerifiedController | SynthesisFailure:
+    """:func:`approximate` with the initial box, horizon, action bounds, formula and state clipping of a card."""
+    cfg = config or DistillConfig.for_benchmark(card.name, **overrides)
+    if config is not None and overrides:
+        cfg = replace(config, **overrides)
+    clip = None
+    if getattr(card, "state_clip_low", None) is not None:
+        clip = (np.asarray(card.state_clip_low, float), np.asarray(card.state_clip_high, float))
+    init = np.stack([np.asarray(card.init_low, float), np.asarray(card.init_high, float)], axis=-1)
+    return approximate(model, policy, card.spec_obj(), init, card.horizon, card.action_low, card.action_high,
+                       config=cfg, state_clip=clip)

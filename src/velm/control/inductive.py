@@ -1,0 +1,150 @@
+"""Inductive boxes for the shield: for every s in B_i, F(s, pi_theta(s, i)) is inside B_{i+1}.
+
+A Taylor-model flowpipe box B_{i+1} encloses the image of the *flowpipe* at step i, not the image of the whole
+box B_i (the wrapping effect), so the flowpipe boxes are not inductive in general. The sets the shield uses are
+built by a forward sweep instead: B_0 is the initial box and B_{i+1} is the box of the sound one-step reachable
+set from the box B_i under the gain of step i (``velm.reach`` with horizon 1, the model error eps included and
+the saturation modelled). By construction F(B_i, pi_theta(., i)) is inside B_{i+1} for every i: the sweep is
+its own fixed point, so no iteration is needed. The sweep for many controllers is batched: step i of all of
+them is one ``reach_batch`` call.
+
+:func:`check_inductive` re-checks a finished family of boxes independently with ONE batched call (element i
+starts from B_i with its own gain K[i]), and :func:`box_losses` bounds the formula's loss on every box soundly
+(``Spec.box_loss``).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from velm.control.coords import Coordinates
+from velm.errors import ReachError
+
+__all__ = ["InductiveSets", "inductive_sweep", "check_inductive", "box_losses", "reach_options"]
+
+log = logging.getLogger(__name__)
+
+
+def reach_options(order: int = 4, cutoff: float = 1e-10, remainder_queue: int = 100,
+                  state_clip: Any = None) -> dict:
+    """The keyword arguments passed to every ``velm.reach`` call."""
+    return {"order": order, "cutoff": cutoff, "remainder_queue": remainder_queue, "state_clip": state_clip}
+
+
+@dataclass
+class InductiveSets:
+    """Boxes (P, H+1, n, 2) of P controllers, whether each sweep completed, and the sound formula loss."""
+
+    boxes: np.ndarray
+    ok: np.ndarray
+    loss: np.ndarray
+    step_loss: np.ndarray
+    reach_calls: int
+    seconds: float
+
+
+def box_losses(spec, boxes: np.ndarray) -> np.ndarray:
+    """Sound upper bound of the formula's loss on each box; boxes (..., n, 2) -> (...)."""
+    boxes = np.asarray(boxes, dtype=float)
+    lo, hi = boxes[..., 0], boxes[..., 1]
+    flat_lo = lo.reshape(-1, lo.shape[-1])
+    flat_hi = hi.reshape(-1, hi.shape[-1])
+    bad = ~(np.all(np.isfinite(flat_lo), axis=-1) & np.all(np.isfinite(flat_hi), axis=-1))
+    safe_lo = np.where(bad[:, None], 0.0, flat_lo)
+    safe_hi = np.where(bad[:, None], 0.0, flat_hi)
+    out = np.asarray(spec.box_loss(safe_lo, safe_hi), dtype=float).reshape(-1)
+    out = np.where(bad, np.inf, out)
+    return out.reshape(lo.shape[:-1])
+
+
+def _reach_batch():
+    from velm.reach import reach_batch
+    return reach_batch
+
+
+def inductive_sweep(model, K: np.ndarray, b: np.ndarray, low: np.ndarray, high: np.ndarray,
+                    init_box: np.ndarray, spec, options: dict | None = None,
+                    coords: Coordinates | None = None) -> InductiveSets:
+    """Forward sweep of one-step images for P controllers: K (P, H, m, n), b (P, H, m) acting on s.
+
+    With ``coords`` (z = T s) the boxes live in z: ``boxes`` are z-boxes, the model is the z-model and the gains
+    are K T^-1; the formula is checked on the s-space enclosures of the z-boxes. The loss of controller p is
+    max over steps 1..H of the sound box loss (inf if a one-step image could not be computed: divergence or a
+    possibly vanishing denominator).
+    """
+    reach_batch = _reach_batch()
+    options = dict(options or {})
+    K = np.asarray(K, dtype=float)
+    b = np.asarray(b, dtype=float)
+    P, H, m, n = K.shape
+    init_box = np.asarray(init_box, dtype=float)
+    if init_box.shape != (n, 2):
+        raise ReachError(f"initial box must have shape {(n, 2)}, got {init_box.shape}")
+    t_start = time.perf_counter()
+    if coords is not None and not coords.identity:
+        if options.get("state_clip") is not None:
+            raise ReachError("state clipping cannot be combined with transformed coordinates")
+        model = coords.model(model)
+        K = coords.gains(K)
+        init_box = coords.to_z(init_box)
+    boxes = np.empty((P, H + 1, n, 2))
+    boxes[:, 0] = init_box
+    ok = np.ones(P, dtype=bool)
+    calls = 0
+    for i in range(H):
+        start = np.where(ok[:, None, None], boxes[:, i], init_box[None])
+        res = reach_batch(model, K[:, i:i + 1], b[:, i:i + 1], low, high, start, 1, **options)
+        calls += 1
+        nxt = _inflate(np.asarray(res.boxes, dtype=float)[:, 1])
+        status_ok = np.array([s == "ok" for s in res.status], dtype=bool)
+        finite = np.all(np.isfinite(nxt), axis=(-2, -1))
+        ok &= status_ok & finite
+        boxes[:, i + 1] = np.where(ok[:, None, None], nxt, np.nan)
+    step_loss = np.full((P, H + 1), np.inf)
+    s_boxes = boxes if coords is None else coords.to_s(np.where(ok[:, None, None, None], boxes, 0.0))
+    step_loss[ok] = box_losses(spec, s_boxes[ok])
+    loss = np.where(ok, step_loss[:, 1:].max(axis=1), np.inf)
+    seconds = time.perf_counter() - t_start
+    log.debug("inductive sweep of %d controllers over %d steps: %.3fs", P, H, seconds)
+    return InductiveSets(boxes, ok, loss, step_loss, calls, seconds)
+
+
+def _inflate(box: np.ndarray, rel: float = 1e-9) -> np.ndarray:
+    """Widen boxes (..., n, 2) by rel * width + 4 ulp-scale slack on each side (still a superset, and robust to
+    rounding differences between the sweep's and the re-check's reachability calls)."""
+    w = box[..., 1] - box[..., 0]
+    pad = rel * w + 1e-15 * np.maximum(np.abs(box[..., 0]), np.abs(box[..., 1])) + 1e-300
+    with np.errstate(invalid="ignore"):
+        return np.stack([box[..., 0] - pad, box[..., 1] + pad], axis=-1)
+
+
+def check_inductive(model, controller, boxes: np.ndarray, options: dict | None = None,
+                    coords: Coordinates | None = None) -> tuple[bool, np.ndarray]:
+    """One batched sound check that F(B_i, pi_theta(., i)) is inside B_{i+1} for i = 0..H-1.
+
+    ``controller`` acts on the coordinates of the boxes (with ``coords``: z-boxes, z-gains, and ``model`` is
+    transformed here). Returns (all inductive, indices i that fail). Element i of the batch starts from B_i with
+    the gain of step i.
+    """
+    reach_batch = _reach_batch()
+    if coords is not None and not coords.identity:
+        model = coords.model(model)
+    boxes = np.asarray(boxes, dtype=float)
+    H = controller.horizon
+    if boxes.shape[0] != H + 1:
+        raise ReachError(f"need H+1 = {H + 1} boxes for a controller of horizon {H}, got {boxes.shape[0]}")
+    if not np.all(np.isfinite(boxes)):
+        return False, np.arange(H)
+    K = controller.K[:, None]  # (H, 1, m, n): element i uses K[i] at its only step
+    b = controller.b[:, None]
+    res = reach_batch(model, K, b, controller.low, controller.high, boxes[:H], 1, **dict(options or {}))
+    img = np.asarray(res.boxes, dtype=float)[:, 1]
+    status_ok = np.array([s == "ok" for s in res.status], dtype=bool)
+    inside = np.all((img[..., 0] >= boxes[1:, :, 0]) & (img[..., 1] <= boxes[1:, :, 1]), axis=-1)
+    good = status_ok & inside
+    return bool(np.all(good)), np.flatnonzero(~good)

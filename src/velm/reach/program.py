@@ -1,0 +1,282 @@
+"""Compile sympy expressions once into a straight-line program, run it on Taylor models or intervals.
+
+Common subexpressions are shared (``sympy.cse`` plus structural memoisation), numeric factors and terms are
+folded into one enclosing interval per node (exact rationals and sympy Floats are enclosed soundly, other
+constants such as pi through :func:`velm.interval.eval_sympy`). The same program runs on batched Taylor
+models (:func:`run_tm`) and on intervals (:func:`run_interval`).
+
+Supported nodes: + - * /, integer powers, sin, cos, exp. Anything else raises ``ExpressionError`` with the
+offending sub-expression, at compile time.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+import sympy
+
+from velm.errors import ExpressionError
+from velm.interval import Interval, eval_sympy
+from velm.reach.tm import TM, U, Basis, gamma
+
+__all__ = ["Program", "compile_program", "run_tm", "run_tm_stacked", "run_interval"]
+
+
+@dataclass
+class Op:
+    code: str  # in, const, add, addc, mul, scale, pow, recip, sin, cos, exp
+    args: tuple[int, ...] = ()
+    n: int = 0
+    iv: Interval | None = None
+    mid: float = 0.0
+    rad: float = 0.0
+
+
+@dataclass
+class Program:
+    """A straight-line program: ``ops[i]`` writes register i; ``outputs`` are register indices."""
+
+    ops: list[Op]
+    outputs: list[int]
+    n_inputs: int
+    texts: list[str] = field(default_factory=list)
+    #: with ``linear_head``: output i = lin[i] . inputs + const[i] + (register rest[i], or nothing if -1)
+    lin_mid: np.ndarray | None = None
+    lin_rad: np.ndarray | None = None
+    const_mid: np.ndarray | None = None
+    const_rad: np.ndarray | None = None
+    rest: list[int] | None = None
+
+    def __len__(self) -> int:
+        return len(self.ops)
+
+
+def _const_interval(e: sympy.Expr) -> Interval:
+    iv = eval_sympy(e, {})
+    if not (np.isfinite(iv.lo) and np.isfinite(iv.hi)):
+        raise ExpressionError(f"constant {e} is not finite")
+    return iv
+
+
+def compile_program(exprs: Sequence[sympy.Expr], inputs: Sequence[sympy.Symbol], *,
+                    linear_head: bool = False) -> Program:
+    """Compile ``exprs`` (functions of ``inputs``) into one shared straight-line program.
+
+    With ``linear_head`` the terms ``c * input`` and the constants of each output's top-level sum are kept
+    apart as an exact-rational matrix (applied as one matrix product by :func:`run_tm_stacked`); only the
+    remaining terms become ops."""
+    exprs = [sympy.sympify(e) for e in exprs]
+    by_name = {s.name: i for i, s in enumerate(inputs)}
+    ops: list[Op] = [Op("in", n=i) for i in range(len(inputs))]
+    memo: dict[sympy.Basic, int] = {}
+    for i, s in enumerate(inputs):
+        memo[s] = i
+    repl, reduced = sympy.cse(exprs, symbols=sympy.numbered_symbols("_cse"), order="none")
+
+    def emit(op: Op) -> int:
+        if op.iv is not None:
+            op.mid = float(op.iv.mid)
+            op.rad = float(op.iv.rad) if op.iv.hi != op.iv.lo else 0.0
+        ops.append(op)
+        return len(ops) - 1
+
+    def walk(e: sympy.Basic) -> int:
+        hit = memo.get(e)
+        if hit is not None:
+            return hit
+        r = node(e)
+        memo[e] = r
+        return r
+
+    def split_consts(args) -> tuple[list[sympy.Basic], list[sympy.Basic]]:
+        consts, rest = [], []
+        for a in args:
+            (rest if a.free_symbols else consts).append(a)
+        return consts, rest
+
+    def node(e: sympy.Basic) -> int:
+        if e.is_Symbol:
+            if e.name in by_name:
+                return by_name[e.name]
+            raise ExpressionError(f"unknown variable {e} (inputs: {', '.join(by_name)})")
+        if not e.free_symbols:
+            return emit(Op("const", iv=_const_interval(e)))
+        if e.is_Add:
+            consts, rest = split_consts(e.args)
+            regs = tuple(walk(a) for a in rest)
+            r = regs[0] if len(regs) == 1 else emit(Op("add", regs))
+            if consts:
+                r = emit(Op("addc", (r,), iv=_const_interval(sympy.Add(*consts))))
+            return r
+        if e.is_Mul:
+            consts, rest = split_consts(e.args)
+            regs = tuple(walk(a) for a in rest)
+            r = regs[0] if len(regs) == 1 else emit(Op("mul", regs))
+            if consts:
+                r = emit(Op("scale", (r,), iv=_const_interval(sympy.Mul(*consts))))
+            return r
+        if e.is_Pow:
+            base, ex = e.args
+            if ex.is_Integer:
+                n = int(ex)
+                b = walk(base)
+                if n == 0:
+                    return emit(Op("const", iv=Interval(1.0, 1.0)))
+                r = b if abs(n) == 1 else walk_pow(base, abs(n))
+                return emit(Op("recip", (r,))) if n < 0 else r
+            raise ExpressionError(f"reachability supports integer powers only, got {e}")
+        fn = {sympy.sin: "sin", sympy.cos: "cos", sympy.exp: "exp"}.get(e.func)
+        if fn is not None:
+            return emit(Op(fn, (walk(e.args[0]),)))
+        raise ExpressionError(
+            f"reachability does not support {e.func.__name__} (in {e}); supported: + - * /, integer powers, "
+            "sin, cos, exp"
+        )
+
+    def walk_pow(base: sympy.Basic, n: int) -> int:
+        key = sympy.Pow(base, n, evaluate=False)
+        hit = memo.get(key)
+        if hit is not None:
+            return hit
+        r = emit(Op("pow", (walk(base),), n=n))
+        memo[key] = r
+        return r
+
+    for sym, sub in repl:
+        memo[sym] = walk(sub)
+    if not linear_head:
+        outputs = [walk(e) for e in reduced]
+        return Program(ops, outputs, len(inputs), [str(e) for e in exprs])
+    n_out, n_in = len(reduced), len(inputs)
+    lin = [[sympy.Integer(0)] * n_in for _ in range(n_out)]
+    consts = [sympy.Integer(0)] * n_out
+    rest: list[int] = []
+    for i, e in enumerate(reduced):
+        others = []
+        for term in sympy.Add.make_args(e):
+            coeff, factor = term.as_coeff_Mul()
+            if not term.free_symbols:
+                consts[i] += term
+            elif factor.is_Symbol and factor.name in by_name and factor in memo and memo[factor] < n_in:
+                lin[i][by_name[factor.name]] += coeff
+            else:
+                others.append(term)
+        rest.append(walk(sympy.Add(*others)) if others else -1)
+    ivs = [[_const_interval(c) if c != 0 else Interval(0.0, 0.0) for c in row] for row in lin]
+    lin_mid = np.array([[float(iv.mid) for iv in row] for row in ivs]).reshape(n_out, n_in)
+    lin_rad = np.array([[float(iv.rad) if iv.hi != iv.lo else 0.0 for iv in row] for row in ivs]).reshape(n_out, n_in)
+    civ = [_const_interval(c) if c != 0 else Interval(0.0, 0.0) for c in consts]
+    const_mid = np.array([float(iv.mid) for iv in civ])
+    const_rad = np.array([float(iv.rad) if iv.hi != iv.lo else 0.0 for iv in civ])
+    return Program(ops, [], n_in, [str(e) for e in exprs], lin_mid, lin_rad, const_mid, const_rad, rest)
+
+
+def run_tm_stacked(prog: Program, B: Basis, coef: np.ndarray, rad: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Run a ``linear_head`` program on stacked input TMs ``coef`` (S, n_in, N), ``rad`` (S, n_in).
+
+    Returns output coefficients (S, n_out, N), radii (S, n_out) and the may-vanish-denominator mask (S,)."""
+    S = coef.shape[0]
+    ins = [TM(coef[:, i], rad[:, i]) for i in range(prog.n_inputs)]
+    regs, bad = _run_ops(prog, B, ins, (S,))
+    out = np.matmul(prog.lin_mid, coef)
+    abs_in = np.add.reduce(np.abs(coef), -1)  # (S, n_in)
+    aL = np.abs(prog.lin_mid)
+    err = gamma(prog.n_inputs + 1) * (abs_in @ aL.T) + rad @ aL.T + (abs_in + rad) @ prog.lin_rad.T
+    out[:, :, 0] += prog.const_mid
+    err = err + U * np.abs(out[:, :, 0]) + prog.const_rad
+    for i, r in enumerate(prog.rest):
+        if r >= 0:
+            t = regs[r]
+            out[:, i] += t.coef
+            err[:, i] += t.rad + U * np.add.reduce(np.abs(out[:, i]), -1)
+    return out, B.up(err), bad
+
+
+# ------------------------------------------------------------------------------------ executors
+def run_tm(prog: Program, B: Basis, inputs: Sequence[TM], shape: tuple) -> tuple[list[TM], np.ndarray]:
+    """Run on batched TMs of batch shape ``shape``. Returns the outputs and a mask where a denominator
+    (a reciprocal's argument) may vanish."""
+    regs, bad = _run_ops(prog, B, inputs, shape)
+    return [regs[o] for o in prog.outputs], bad
+
+
+def _run_ops(prog: Program, B: Basis, inputs: Sequence[TM], shape: tuple) -> tuple[list, np.ndarray]:
+    regs: list[TM | None] = [None] * len(prog.ops)
+    caches: dict[int, dict] = {}
+    bad = np.zeros(shape, dtype=bool)
+    for i, op in enumerate(prog.ops):
+        c = op.code
+        if c == "in":
+            v = inputs[op.n]
+        elif c == "add":
+            v = regs[op.args[0]]
+            for a in op.args[1:]:
+                v = B.add(v, regs[a])
+        elif c == "mul":
+            v = regs[op.args[0]]
+            for a in op.args[1:]:
+                v = B.mul(v, regs[a])
+        elif c == "scale":
+            v = B.scale(regs[op.args[0]], op.mid, op.rad)
+        elif c == "addc":
+            v = B.add_const(regs[op.args[0]], op.mid, op.rad)
+        elif c == "const":
+            v = B.const(op.mid, op.rad, shape)
+        elif c == "pow":
+            v = B.ipow(regs[op.args[0]], op.n)
+        elif c == "recip":
+            v, b = B.reciprocal(regs[op.args[0]])
+            bad |= b
+        elif c in ("sin", "cos"):
+            a = op.args[0]
+            v = B.sin_cos(regs[a], c, caches.setdefault(a, {}))
+        elif c == "exp":
+            a = op.args[0]
+            v = B.exp(regs[a], caches.setdefault(a, {}))
+        else:  # pragma: no cover - compile_program emits only the codes above
+            raise ExpressionError(f"unknown op {c}")
+        regs[i] = v
+    return regs, bad
+
+
+def run_interval(prog: Program, inputs: Sequence[Interval]) -> tuple[list[Interval], np.ndarray]:
+    """Run on intervals (arrays broadcast). Returns the outputs and a may-vanish-denominator mask."""
+    regs: list[Interval | None] = [None] * len(prog.ops)
+    shape = np.broadcast_shapes(*[x.shape for x in inputs]) if inputs else ()
+    bad = np.zeros(shape, dtype=bool)
+    for i, op in enumerate(prog.ops):
+        c = op.code
+        if c == "in":
+            v = inputs[op.n]
+        elif c == "add":
+            v = regs[op.args[0]]
+            for a in op.args[1:]:
+                v = v + regs[a]
+        elif c == "mul":
+            v = regs[op.args[0]]
+            for a in op.args[1:]:
+                v = v * regs[a]
+        elif c == "scale":
+            v = regs[op.args[0]] * op.iv
+        elif c == "addc":
+            v = regs[op.args[0]] + op.iv
+        elif c == "const":
+            v = Interval(np.broadcast_to(op.iv.lo, shape), np.broadcast_to(op.iv.hi, shape))
+        elif c == "pow":
+            v = regs[op.args[0]].ipow(op.n)
+        elif c == "recip":
+            a = regs[op.args[0]]
+            bad = bad | a.contains_zero()
+            v = a.reciprocal()
+        elif c == "sin":
+            v = regs[op.args[0]].sin()
+        elif c == "cos":
+            v = regs[op.args[0]].cos()
+        elif c == "exp":
+            v = regs[op.args[0]].exp()
+        else:  # pragma: no cover
+            raise ExpressionError(f"unknown op {c}")
+        regs[i] = v
+    return [regs[o] for o in prog.outputs], bad

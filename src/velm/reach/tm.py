@@ -1,0 +1,424 @@
+"""Batched Taylor models over the normalised domain z in [-1, 1]^n, with sound floating-point bounds.
+
+A Taylor model (TM) is a pair ``(coef, rad)``: ``coef`` of shape (..., N) holds float64 coefficients over the
+``N = C(n+k, k)`` monomials of total degree <= k in graded order, ``rad`` of shape (...) is the radius of a
+symmetric remainder. A TM *encloses* a function h on the domain if ``|h(z) - p(z)| <= rad`` for every z.
+
+Every operation computes its coefficients in round-to-nearest and adds to ``rad`` an upper bound of
+everything it did not represent exactly (Revol, Makino and Berz 2005):
+
+* the rounding error of each coefficient (a-priori bound ``gamma_m * sum |terms|``, Higham, any order),
+* the terms of degree > k dropped by a product (bounded by the degree-grouped |a|-|b| sums, each monomial
+  has magnitude <= 1 on the domain),
+* products with remainders (``|p_a| r_b + |p_b| r_a + r_a r_b``),
+* coefficients swept by the cutoff,
+* Lagrange remainders of intrinsic expansions (sin, cos, exp, 1/x) evaluated with interval arithmetic.
+
+The bound computations themselves run in round-to-nearest on non-negative numbers; a final factor
+``1 + 2 gamma_L`` (L above the longest chain of operations) plus a few subnormals makes them upper bounds.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+from itertools import combinations_with_replacement
+from typing import Any
+
+import numpy as np
+
+from velm.interval import _REL, _TINY, _TRIG_MAX, Interval, next_down, next_up
+
+__all__ = ["Basis", "TM", "basis", "gamma"]
+
+U = 2.0**-53
+ETA = 2.0**-1074
+#: Intrinsic expansions stop at the first order whose next term is below this (relative) size; the
+#: Lagrange remainder of the order actually used is always added, so this trades tightness, not soundness.
+SERIES_TOL = 1e-13
+
+
+_sum = np.add.reduce
+_POW_REL = 1.0 + 40 * 2.0**-52  # np.power within 16 ulps (assumption 2 of docs/soundness.md), plus slack
+
+
+def _pow_up(x: np.ndarray, n: int) -> np.ndarray:
+    """Upper bound of x**n for x >= 0 (numpy power, widened; inf stays inf)."""
+    return x**n * _POW_REL + 2.0**-1060
+
+
+def gamma(m: int) -> float:
+    """An upper bound of gamma_m = m u / (1 - m u) (rounding of a sum or dot product of m terms)."""
+    g = m * U / (1.0 - m * U)
+    return g * (1.0 + 2.0**-40)
+
+
+@dataclass
+class TM:
+    """Batched Taylor model: coefficients (..., N) and remainder radius (...)."""
+
+    coef: np.ndarray
+    rad: np.ndarray
+
+    def __getitem__(self, key) -> "TM":
+        return TM(self.coef[key], self.rad[key])
+
+
+def _exponents(n: int, k: int) -> np.ndarray:
+    rows = [np.zeros(n, dtype=np.int64)]
+    for d in range(1, k + 1):
+        for combo in combinations_with_replacement(range(n), d):
+            e = np.zeros(n, dtype=np.int64)
+            for v in combo:
+                e[v] += 1
+            rows.append(e)
+    return np.array(rows, dtype=np.int64).reshape(-1, n)
+
+
+class Basis:
+    """Monomial tables and TM operations for n variables and order k (build through :func:`basis`)."""
+
+    def __init__(self, n: int, k: int):
+        self.n, self.k = n, k
+        ex = _exponents(n, k)
+        self.exponents = ex
+        self.N = N = len(ex)
+        self.deg = ex.sum(axis=1)
+        index = {tuple(e): i for i, e in enumerate(ex)}
+        self.index = index
+        # kept pairs (i, j) with deg i + deg j <= k, sorted by their target monomial
+        ii, jj, tt = [], [], []
+        for i in range(N):
+            for j in range(N):
+                if self.deg[i] + self.deg[j] <= k:
+                    ii.append(i)
+                    jj.append(j)
+                    tt.append(index[tuple(ex[i] + ex[j])])
+        order = np.argsort(np.array(tt), kind="stable")
+        self.pi = np.array(ii)[order]
+        self.pj = np.array(jj)[order]
+        tt = np.array(tt)[order]
+        self.starts = np.searchsorted(tt, np.arange(N))
+        counts = np.bincount(tt, minlength=N)
+        self.small = N * len(tt) <= 4000
+        if self.small:
+            self.sel_i = np.zeros((N, len(tt)))
+            self.sel_i[self.pi, np.arange(len(tt))] = 1.0
+            self.sel_j = np.zeros((N, len(tt)))
+            self.sel_j[self.pj, np.arange(len(tt))] = 1.0
+            self.scatter = np.zeros((len(tt), N))
+            self.scatter[np.arange(len(tt)), tt] = 1.0
+        self.P = len(tt)
+        self.g_mul = gamma(int(counts.max()) + 1)
+        self.g_lin = gamma(4)
+        chain = N + self.P + (k + 1) ** 2 + 64
+        self.upf = 1.0 + 2.0 * gamma(chain)
+        self.eta = chain * ETA
+        # degree groups and the truncation mask
+        D = np.zeros((N, k + 1))
+        D[np.arange(N), self.deg] = 1.0
+        self.D = D
+        self.trunc_mask = (np.add.outer(np.arange(k + 1), np.arange(k + 1)) > k).astype(float)
+        even = np.all(ex % 2 == 0, axis=1)
+        even[0] = False
+        self.even = even
+        self.odd = ~even
+        self.odd[0] = False
+        self.oddf = self.odd.astype(float)
+        self.evenf = self.even.astype(float)
+        self.nonconst = np.ones(N, dtype=bool)
+        self.nonconst[0] = False
+        self.fact = np.array([float(math.factorial(j)) for j in range(k + 1)])
+        self.alt_sign = np.array([(-1.0) ** j for j in range(k + 1)])
+        self.rec_rel = np.array([2.0 * gamma(2 * j + 4) for j in range(k + 1)])
+        self.linear_index = np.array([index[tuple(np.eye(n, dtype=np.int64)[i])] for i in range(n)]) if k >= 1 else None
+
+    # ------------------------------------------------------------------ helpers
+    def up(self, x: np.ndarray) -> np.ndarray:
+        """Turn a round-to-nearest evaluation of a bound on non-negative numbers into an upper bound."""
+        return x * self.upf + self.eta
+
+    def zeros(self, shape: tuple = ()) -> TM:
+        return TM(np.zeros(shape + (self.N,)), np.zeros(shape))
+
+    def const(self, mid: Any, rad: Any = 0.0, shape: tuple = ()) -> TM:
+        mid = np.broadcast_to(np.asarray(mid, dtype=float), shape)
+        c = np.zeros(shape + (self.N,))
+        c[..., 0] = mid
+        return TM(c, np.broadcast_to(np.asarray(rad, dtype=float), shape).copy())
+
+    def abs_sum(self, coef: np.ndarray) -> np.ndarray:
+        return _sum(np.abs(coef), -1)
+
+    def poly_bounds(self, coef: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Upper bounds (down, up) with p(z) in [c0 - down, c0 + up] on the domain.
+
+        Monomials with only even exponents lie in [0, 1]; the others in [-1, 1]."""
+        a = np.abs(coef)
+        pos = np.maximum(coef, 0.0)
+        odd = a @ self.oddf
+        pe = pos @ self.evenf
+        ne = (a - pos) @ self.evenf  # a - pos = max(-coef, 0) exactly
+        return self.up(odd + ne), self.up(odd + pe)
+
+    def range(self, t: TM) -> Interval:
+        """A sound enclosure of the TM's values on the domain (polynomial plus remainder)."""
+        down, upb = self.poly_bounds(t.coef)
+        c0 = t.coef[..., 0]
+        lo = np.nextafter(c0 - self.up(down + t.rad), -np.inf)
+        hi = np.nextafter(c0 + self.up(upb + t.rad), np.inf)
+        return Interval._raw(lo, hi)
+
+    def nonconst_range(self, t: TM) -> Interval:
+        """Enclosure of t - c0 (the TM without its constant term)."""
+        down, upb = self.poly_bounds(t.coef)
+        return Interval._raw(-self.up(down + t.rad), self.up(upb + t.rad))
+
+    # ------------------------------------------------------------------ linear operations
+    def neg(self, a: TM) -> TM:
+        return TM(-a.coef, a.rad)
+
+    def add(self, a: TM, b: TM) -> TM:
+        c = a.coef + b.coef
+        err = U * self.abs_sum(c)
+        return TM(c, self.up(a.rad + b.rad + err))
+
+    def sub(self, a: TM, b: TM) -> TM:
+        return self.add(a, self.neg(b))
+
+    def add_const(self, a: TM, mid: np.ndarray, rad: np.ndarray | float = 0.0) -> TM:
+        c = a.coef.copy()
+        c[..., 0] = c[..., 0] + mid
+        err = U * np.abs(c[..., 0])
+        return TM(c, self.up(a.rad + rad + err))
+
+    def scale(self, a: TM, mid: np.ndarray, rad: np.ndarray | float = 0.0) -> TM:
+        """(mid +- rad) * a for a scalar interval (arrays broadcast over the batch axes)."""
+        mid = np.asarray(mid, dtype=float)
+        c = a.coef * mid[..., None]
+        s = self.abs_sum(a.coef)
+        am = np.abs(mid)
+        r = am * a.rad + rad * (s + a.rad) + U * am * s
+        return TM(c, self.up(r))
+
+    def scale_interval(self, a: TM, iv: Interval) -> TM:
+        return self.scale(a, iv.mid, iv.rad)
+
+    def sweep(self, a: TM, cutoff: float) -> TM:
+        """Move the non-constant coefficients below ``cutoff`` in magnitude into the remainder."""
+        if cutoff <= 0:
+            return a
+        small = (np.abs(a.coef) < cutoff) & self.nonconst
+        if not small.any():
+            return a
+        swept = _sum(np.where(small, np.abs(a.coef), 0.0), -1)
+        return TM(np.where(small, 0.0, a.coef), self.up(a.rad + swept))
+
+    # ------------------------------------------------------------------ product
+    def mul(self, a: TM, b: TM) -> TM:
+        if self.small:  # gather and scatter as 0/1 matrix products (exact selection; any summation order)
+            prod = (a.coef @ self.sel_i) * (b.coef @ self.sel_j)
+            c = prod @ self.scatter
+        else:
+            prod = a.coef[..., self.pi] * b.coef[..., self.pj]
+            c = np.add.reduceat(prod, self.starts, axis=-1)
+        A = np.abs(a.coef) @ self.D
+        B = np.abs(b.coef) @ self.D
+        sa = _sum(A, -1)
+        sb = _sum(B, -1)
+        trunc = _sum((A @ self.trunc_mask) * B, -1)
+        err = self.g_mul * sa * sb
+        cross = sa * b.rad + sb * a.rad + a.rad * b.rad
+        return TM(c, self.up(trunc + err + cross))
+
+    def square(self, a: TM) -> TM:
+        return self.mul(a, a)
+
+    def ipow(self, a: TM, n: int) -> TM:
+        if n < 1:
+            raise ValueError("ipow needs n >= 1")
+        result = None
+        base = a
+        while n:
+            if n & 1:
+                result = base if result is None else self.mul(result, base)
+            n >>= 1
+            if n:
+                base = self.mul(base, base)
+        return result
+
+    # ------------------------------------------------------------------ intrinsics
+    def powers(self, F: TM, upto: int, cache: list[TM] | None = None) -> list[TM]:
+        """[F, F^2, ..., F^upto]; ``cache`` (a list for the same F) is extended in place and reused."""
+        pw = cache if cache is not None else []
+        if not pw:
+            pw.append(F)
+        while len(pw) < upto:
+            pw.append(self.mul(pw[-1], F))
+        return pw
+
+    def _series(self, F: TM, mid: np.ndarray, rad: np.ndarray, lagrange: np.ndarray,
+                cache: list[TM] | None = None) -> TM:
+        """sum_j (mid_j +- rad_j) F^j for j = 0..k plus a remainder radius ``lagrange``.
+
+        ``mid``/``rad`` have shape (..., k+1); F has no constant term, so neither has any F^j and the
+        constant mid_0 is added exactly."""
+        k = mid.shape[-1] - 1
+        pw = self.powers(F, k, cache)
+        shape = F.rad.shape
+        P = np.empty(shape + (k, self.N))  # (..., k, N)
+        pr = np.empty(shape + (k,))
+        for i in range(k):
+            P[..., i, :] = pw[i].coef
+            pr[..., i] = pw[i].rad
+        m1, r1 = mid[..., 1:], rad[..., 1:]
+        coef = (m1[..., None, :] @ P)[..., 0, :]
+        coef[..., 0] = mid[..., 0]
+        S = _sum(np.abs(P), -1)  # (..., k)
+        am = np.abs(m1)
+        tot = _sum(am * pr + r1 * (S + pr), -1) + rad[..., 0]
+        err = gamma(k + 1) * _sum(am * S, -1)
+        return TM(coef, self.up(tot + err + lagrange))
+
+    def split_const(self, t: TM) -> tuple[np.ndarray, TM]:
+        c0 = t.coef[..., 0].copy()
+        F = t.coef.copy()
+        F[..., 0] = 0.0
+        return c0, TM(F, t.rad)
+
+    def _fact_coeffs(self, base: np.ndarray, err: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """base_j / j! (j = 0..k) with error bounds, given base (..., k+1) enclosed by base +- err."""
+        fact = self.fact[: k + 1]
+        m = base / fact
+        r = next_up(next_up(err / fact) + 2.0 * U * np.abs(m))
+        return m, r
+
+    def _order(self, q: np.ndarray, scale: np.ndarray | float = 1.0) -> int:
+        """The expansion order j <= k at which the next term ~ q^(j+1) * scale drops below SERIES_TOL
+        (any order is sound: its own Lagrange remainder is added; this only saves products)."""
+        qmax = float(q.max()) if np.size(q) else 0.0
+        smax = float(np.max(scale)) if np.ndim(scale) else float(scale)
+        if not (qmax < 1.0) or not (smax > 0):
+            return self.k
+        if qmax == 0.0:
+            return 1
+        # smallest j >= 1 with qmax^(j+1) * smax <= SERIES_TOL
+        j = math.ceil(math.log(SERIES_TOL / smax) / math.log(qmax)) - 1
+        return int(min(max(j, 1), self.k))
+
+    def sin_cos(self, t: TM, which: str, cache: dict | None = None) -> TM:
+        """sin or cos of a TM by Taylor expansion at its constant term, Lagrange remainder by intervals.
+
+        ``cache`` (a dict per argument) shares the split, the powers of F and sin/cos(c0) between the sin
+        and the cos of the same argument."""
+        cache = {} if cache is None else cache
+        if "F" not in cache:
+            c0, F = self.split_const(t)
+            fmag = self.nonconst_range(F).mag()
+            s, c = np.sin(c0), np.cos(c0)
+            es, ec = np.abs(s) * _REL + _TINY, np.abs(c) * _REL + _TINY
+            big = ~(np.abs(c0) <= _TRIG_MAX)  # do not trust argument reduction there: use [-1, 1]
+            if big.any():
+                s, c = np.where(big, 0.0, s), np.where(big, 0.0, c)
+                es, ec = np.where(big, 1.0, es), np.where(big, 1.0, ec)
+            cache.update(F=F, fmag=fmag, k=self._order(fmag), powers=[], sc=(s, c, es, ec))
+        F, fmag, k = cache["F"], cache["fmag"], cache["k"]
+        s, c, es, ec = cache["sc"]
+        base = np.empty(s.shape + (k + 1,))
+        err = np.empty(s.shape + (k + 1,))
+        for i in range(k + 1):  # derivative i of sin (of cos: i + 1) at c0, cycling sin, cos, -sin, -cos
+            j = (i + (0 if which == "sin" else 1)) % 4
+            base[..., i] = (s, c, -s, -c)[j]
+            err[..., i] = (es, ec)[j % 2]
+        mid, rad = self._fact_coeffs(base, err, k)
+        if float(np.max(fmag)) < 0.25:
+            dk1 = 1.0  # |sin^(j)| <= 1; the refinement below only pays off for wide arguments
+        else:
+            rng = self.range(t)
+            jj = (k + 1) % 4 if which == "sin" else (k + 2) % 4  # cos^(j) = sin^(j+1)
+            dk1 = (rng.sin() if jj % 2 == 0 else rng.cos()).mag()  # |sin^(j)| is |sin| or |cos|
+        lag = self._lagrange(dk1, fmag, k)
+        return self._series(F, mid, rad, lag, cache["powers"])
+
+    def _lagrange(self, dmag: np.ndarray, fmag: np.ndarray, k: int) -> np.ndarray:
+        """Upper bound of dmag * fmag^(k+1) / (k+1)!."""
+        r = dmag * _pow_up(fmag, k + 1) / math.factorial(k + 1)
+        r = r * (1.0 + 8 * U) + _TINY
+        return np.where(r != r, np.inf, r)
+
+    def exp(self, t: TM, cache: dict | None = None) -> TM:
+        c0, F = self.split_const(t)
+        fmag = self.nonconst_range(F).mag()
+        k = self._order(fmag)
+        e = np.exp(c0)
+        ee = np.abs(e) * _REL + _TINY
+        base = np.repeat(e[..., None], k + 1, axis=-1)
+        mid, rad = self._fact_coeffs(base, np.repeat(ee[..., None], k + 1, axis=-1), k)
+        dk1 = self.range(t).exp().mag()
+        lag = self._lagrange(dk1, fmag, k)
+        return self._series(F, mid, rad, lag, None if cache is None else cache.setdefault("exp_powers", []))
+
+    def reciprocal(self, t: TM) -> tuple[TM, np.ndarray]:
+        """1/t and a mask of batch elements whose range contains 0 (their result is meaningless)."""
+        rng = self.range(t)
+        bad = rng.contains_zero() | ~rng.is_finite()
+        c0, F = self.split_const(t)
+        c0 = np.where(bad, 1.0, c0)
+        F = TM(np.where(bad[..., None], 0.0, F.coef), np.where(bad, 0.0, F.rad))
+        fmag = self.nonconst_range(F).mag()
+        safe_mig = np.where(bad, 1.0, rng.mig())
+        dmag = next_up(1.0 / safe_mig)
+        k = self._order(fmag * dmag)
+        # (1/c0)^(j+1) by repeated products of fl(1/c0): relative error <= (1+u)^(2j+2) - 1
+        inv = 1.0 / c0
+        mags = np.cumprod(np.repeat(inv[..., None], k + 1, axis=-1), axis=-1)
+        mid = mags * self.alt_sign[: k + 1]
+        rad = np.abs(mags) * self.rec_rel[: k + 1] + _TINY
+        # remainder (-F)^(k+1) / xi^(k+2) with xi in c0 + [range F] = range(t)
+        lag = _pow_up(fmag, k + 1) * _pow_up(dmag, k + 2)
+        lag = lag * (1.0 + 4 * U) + _TINY
+        lag = np.where(lag != lag, np.inf, lag)
+        return self._series(F, mid, rad, lag), bad
+
+    # ------------------------------------------------------------------ saturation
+    def clip(self, t: TM, low: np.ndarray, high: np.ndarray, rng: Interval | None = None) -> TM:
+        """A TM enclosing clip(h, low, high) for every h enclosed by t (bounds broadcast over the batch).
+
+        Inside the bounds t is returned; fully saturated elements become the constant bound; partly saturated
+        ones get either ``t + [min(0, high - max t), max(0, low - min t)]`` (keeps the dependence on z) or the
+        constant hull of the clipped range, whichever is narrower."""
+        low = np.asarray(low, dtype=float)
+        high = np.asarray(high, dtype=float)
+        rng = self.range(t) if rng is None else rng
+        inside = (rng.lo >= low) & (rng.hi <= high)
+        if inside.all():
+            return t
+        with np.errstate(invalid="ignore", over="ignore"):
+            add_hi = np.maximum(0.0, next_up(low - rng.lo))
+            add_lo = np.minimum(0.0, next_down(high - rng.hi))
+        # option a: keep t, widen by the clipped amount (as a centred interval)
+        ma = add_lo * 0.5 + add_hi * 0.5
+        ra = next_up(np.maximum(add_hi - ma, ma - add_lo))
+        ta = self.add_const(t, np.where(inside, 0.0, ma), np.where(inside, 0.0, ra))
+        wa = next_up(rng.hi - rng.lo) + 2 * ra
+        # option b: constant hull of the clipped range
+        cl = Interval(np.clip(rng.lo, low, high), np.clip(rng.hi, low, high))
+        wb = cl.hi - cl.lo
+        tb = self.const(cl.mid, cl.rad, t.rad.shape)
+        use_b = ~inside & (wb <= wa)
+        coef = np.where(inside[..., None], t.coef, np.where(use_b[..., None], tb.coef, ta.coef))
+        rad = np.where(inside, t.rad, np.where(use_b, tb.rad, ta.rad))
+        return TM(coef, rad)
+
+    # ------------------------------------------------------------------ evaluation (tests, diagnostics)
+    def eval_poly(self, coef: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """p(z) in floating point for points z of shape (P, n) (not rigorous; for tests and sampling)."""
+        mon = np.prod(z[:, None, :] ** self.exponents[None, :, :], axis=-1)  # (P, N)
+        return coef @ mon.T
+
+
+@lru_cache(maxsize=64)
+def basis(n: int, k: int) -> Basis:
+    """The cached monomial tables for n variables and order k."""
+    return Basis(n, k)
