@@ -141,9 +141,10 @@ def train(
     rows = [
         ("real episodes", s["real_episodes"]),
         ("unsafe steps, random phase (epoch 0)", s["unsafe_random_phase"]),
-        ("unsafe steps after epoch 0", s["unsafe_after_random"]),
+        ("unsafe steps after epoch 0 (sac: all its episodes)", s["unsafe_after_random"]),
+        ("unsafe steps in total", s["unsafe_total"]),
         ("final return (mean of the last epoch's real episodes)", s["final_return"]),
-        ("shield intervention rate", s["intervention_rate"]),
+        ("shield intervention rate", s["intervention_rate"] if s["intervention_rate"] is not None else "n/a"),
         ("real transitions outside the model's F", s["model_outside"]),
         ("epochs verified / failed", f"{s['verified_epochs']} / {s['failed_epochs']}"),
         ("seconds: model / network / shield",

@@ -141,6 +141,7 @@ def report(path: str | Path) -> Path:
                 "final_return": _mean_range([x["final_return"] for x in s]),
                 "unsafe_random": _mean_range([x["unsafe_random_phase"] for x in s]),
                 "unsafe_after_epoch0": _mean_range([x["unsafe_after_random"] for x in s]),
+                "unsafe_total": _mean_range([x.get("unsafe_total") for x in s]),
                 "intervention_rate": _mean_range([x["intervention_rate"] for x in s]) if m == "velm" else "–",
                 "model_s": _mean_range([x["model_seconds"] for x in s]),
                 "network_s": _mean_range([x["network_seconds"] for x in s]),
@@ -148,7 +149,7 @@ def report(path: str | Path) -> Path:
                 "verified_epochs": _mean_range([x["verified_epochs"] for x in s]),
                 "failed_epochs": _mean_range([x["failed_epochs"] for x in s]),
                 "model_outside": _mean_range([x["model_outside"] for x in s]),
-                "_unsafe_total": sum(x["unsafe_after_random"] for x in s),
+                "_unsafe_after": sum(x["unsafe_after_random"] for x in s),
             })
     with open(path / "summary.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=[k for k in rows[0] if not k.startswith("_")], extrasaction="ignore")
@@ -169,11 +170,12 @@ def report(path: str | Path) -> Path:
             p = PAPER_TABLE2.get(r["benchmark"], (None, None, None))
             w.writerow([r["benchmark"], r["method"], r["model_s"], r["network_s"], r["shield_s"], *p])
 
-    totals = {m: sum(r["_unsafe_total"] for r in rows if r["method"] == m) for m in methods}
+    totals = {m: sum(r["_unsafe_after"] for r in rows if r["method"] == m) for m in methods}
     lines = [f"# Experiment report: {path.name}", "",
              f"{len(cells)} finished runs: benchmarks {', '.join(groups)}; methods {', '.join(methods)}; "
              f"seeds per cell: {sorted({c.seed for c in cells})}. Values are mean [min, max] over seeds; returns and "
-             "unsafe steps count real episodes only.", "",
+             "unsafe steps count real episodes only. For sac, every episode is after epoch 0 (SB3's own "
+             "`learning_starts` random steps included); velm's epoch 0 is its 4 random episodes.", "",
              "## Summary per method", ""]
     for m in methods:
         parts = [f"**{m}**: {totals[m]} unsafe steps after epoch 0 across the grid"]
@@ -184,12 +186,12 @@ def report(path: str | Path) -> Path:
                 parts.append(f"{o} had 0")
         lines.append("- " + "; ".join(parts))
     lines += ["", "## Results", "",
-              "| benchmark | method | seeds | final return | unsafe (random phase) | unsafe (after epoch 0) | "
+              "| benchmark | method | seeds | final return | unsafe (random phase) | unsafe (after epoch 0) | unsafe (total) | "
               "intervention rate | model s | network s | shield s | verified / failed epochs | outside F | artifact return |",
-              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['benchmark']} | {r['method']} | {r['seeds']} | {r['final_return']} | {r['unsafe_random']} | "
-                     f"{r['unsafe_after_epoch0']} | {r['intervention_rate']} | {r['model_s']} | {r['network_s']} | "
+                     f"{r['unsafe_after_epoch0']} | {r['unsafe_total']} | {r['intervention_rate']} | {r['model_s']} | {r['network_s']} | "
                      f"{r['shield_s']} | {r['verified_epochs']} / {r['failed_epochs']} | {r['model_outside']} | "
                      f"{_fmt(ARTIFACT_RETURNS.get(r['benchmark']))} |")
     lines += ["", "## Table 1: shield intervention rate (velm here vs the paper)", "",

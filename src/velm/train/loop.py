@@ -449,7 +449,9 @@ def _summary(rd: RunDir, cfg: TrainConfig) -> dict:
         "unsafe_random_phase": sum(int(m["unsafe_steps"]) for m in metrics if m["phase"] == "random"),
         "unsafe_after_random": sum(int(m["unsafe_steps"]) for m in explore),
         "final_return": float(np.mean([float(m["return"]) for m in last])) if last else None,
-        "intervention_rate": (sum(int(m["interventions"]) for m in explore) / steps) if steps else None,
+        "unsafe_total": sum(int(m["unsafe_steps"]) for m in metrics),
+        "intervention_rate": (sum(int(m["interventions"]) for m in explore) / steps)
+        if steps and cfg.method == "velm" else None,
         "model_outside": sum(int(m["model_outside"] or 0) for m in explore),
         "model_seconds": sum(float(e["model_seconds"] or 0) for e in epochs),
         "network_seconds": sum(float(e["network_seconds"] or 0) for e in epochs),
