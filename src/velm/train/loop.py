@@ -222,7 +222,7 @@ class _Run:
         relearn = self.model is None or self.cfg.relearn == "always"
         if not relearn and len(self.data) > st.fitted_on:
             new = Transitions(*(getattr(self.data, f)[st.fitted_on:] for f in self.data.__dataclass_fields__))
-            report = validity(self.model, new)
+            report = validity(self.model, new, self.card)
             relearn = needs_relearn(report, self.cfg.relearn_tolerance)
             self.rd.event("model_validity", epoch=st.epoch, **_jsonable(report))
         if relearn:
@@ -249,7 +249,8 @@ class _Run:
         if self.card.state_clip_low is not None:
             clip = (self.card.state_clip_low, self.card.state_clip_high)
         shield = Shield(self.model, verified, self.agent, state_clip=clip)
-        n = min(self.cfg.episodes_per_epoch, self.cfg.real_episodes - self.state.episodes_done)
+        cfg = self.cfg
+        n = min(cfg.episodes_per_epoch, cfg.real_episodes - self.state.episodes_done)
         saved: dict[str, np.ndarray] = {}
         for e in range(n):
             k = self.state.episodes_done
@@ -257,7 +258,12 @@ class _Run:
             flags: list[bool] = []
 
             def act(s, t):
-                a, intervened = shield(s, t)
+                if cfg.stochastic_exploration:
+                    # explore with SAC's stochastic policy; the shield checks each sampled action
+                    proposed, _ = self.agent.predict(np.asarray(s, dtype=np.float32), deterministic=False)
+                    a, intervened = shield.filter(s, t, np.asarray(proposed, dtype=float))
+                else:
+                    a, intervened = shield(s, t)
                 flags.append(bool(intervened))
                 return a, intervened
 
