@@ -312,3 +312,28 @@ def test_partly_saturated_controller_propagates_remainder_soundly():
             S = model.predict(S, ctrl(S, t)) + sign * eps
             traj.append(S)
         _check_contained(res.boxes, np.array(traj))
+
+
+def test_linear_atom_with_inexact_decimal_coefficients():
+    """Atom coefficients such as 0.1 are not doubles: the bound must still cover the exact support value."""
+    H = 30
+    eps = 2.0**-10
+    model = SymbolicModel(["x", "v"], ["u"], ["x + 0.1*v", "v + 0.1*u"], eps=eps)
+    ctrl = TimeVaryingLinear.constant(np.array([[-0.5, -1.0]]), H, -np.inf, np.inf)
+    box = np.array([[-0.3, 0.1], [0.2, 0.25]])
+    spec = parse_spec("0.1*x + 0.3*v <= 0.7", ["x", "v"])
+    res = reach(model, ctrl, box, H, order=1, remainder_queue=1000, spec=spec)
+    tenth = Fraction(1, 10)
+    M = [[Fraction(1), tenth], [-tenth / 2, 1 - tenth]]
+    c0 = [(Fraction(box[i, 0]) + Fraction(box[i, 1])) / 2 for i in range(2)]
+    r0 = [(Fraction(box[i, 1]) - Fraction(box[i, 0])) / 2 for i in range(2)]
+    _, powers = _exact_hulls(M, [Fraction(0)] * 2, c0, r0, [Fraction(eps)] * 2, H)
+    a = [Fraction(1, 10), Fraction(3, 10)]
+    for t in (1, 10, H):
+        Mt = powers[t]
+        centre = sum(a[i] * sum(Mt[i][j] * c0[j] for j in range(2)) for i in range(2))
+        h = centre + sum(abs(sum(a[i] * Mt[i][j] for i in range(2))) * r0[j] for j in range(2))
+        h += sum(abs(sum(a[i] * powers[s][i][j] for i in range(2))) * Fraction(eps) for s in range(t) for j in range(2))
+        exact_g_max = h - Fraction(7, 10)
+        assert Fraction(res.atom_upper[t, 0]) >= exact_g_max
+        assert res.atom_upper[t, 0] <= float(exact_g_max) + 1e-9

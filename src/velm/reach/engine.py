@@ -307,6 +307,8 @@ def _reach_batch(model, K, b, low, high, init_boxes, horizon, *, spec, order, cu
     if lin_idx:
         Am, Ar, c_hi = _linear_atom_tables(tuple((tuple(atoms[i].coeffs_exact), atoms[i].const_exact)
                                                 for i in lin_idx))
+        ar_any = bool(np.any(Ar))
+        aAm_T = np.abs(Am).T
     poly_progs = [_compile_atom(atoms[i].expr, sym_state) for i in poly_idx]
     atom_upper = np.full((Bn, horizon + 1, len(atoms)), np.inf) if atoms else None
 
@@ -335,15 +337,15 @@ def _reach_batch(model, K, b, low, high, init_boxes, horizon, *, spec, order, cu
         vals = np.full((Bn, len(atoms)), np.inf)
         if lin_idx:
             lc = np.matmul(Am, p)
-            err = gn * (_sum(np.abs(p), -1) @ np.abs(Am).T)
+            err = gn * (_sum(np.abs(p), -1) @ aAm_T)
             down, upb = Bs.poly_bounds(lc)
             AG = np.matmul(Am, G[:, :, :used])  # (B, a, used)
-            sg = _sum(np.abs(AG), -1) + gn * (g @ np.abs(Am).T)
-            mag = np.maximum(np.abs(box_lo), np.abs(box_hi))
-            wrap = mag @ Ar.T
-            with np.errstate(invalid="ignore", over="ignore"):
-                hi = next_up(lc[..., 0] + Bs.up(upb + err + sg + wrap))
-                hi = next_up(hi + c_hi)
+            sg = _sum(np.abs(AG), -1) + gn * (g @ aAm_T)
+            tot = upb + err + sg
+            if ar_any:  # inexact atom coefficients: |(a - a_m) s| <= a_r |s|
+                tot = tot + np.maximum(np.abs(box_lo), np.abs(box_hi)) @ Ar.T
+            hi = next_up(lc[..., 0] + Bs.up(tot))
+            hi = next_up(hi + c_hi)
             vals[:, lin_idx] = hi
         for j, prog in zip(poly_idx, poly_progs):
             ins = [TM(p[:, i], g[:, i]) for i in range(n)]
@@ -510,8 +512,8 @@ def reach(
     """Reachable-set enclosure of one closed loop (see :func:`reach_batch`).
 
     With ``split`` (parts per dimension) and a ``spec``: when the loss on the whole box is not 0 (the check
-    is inconclusive), the initial box is split into ``split**n`` sub-boxes that run as one batch; boxes are
-    then the hulls, atom bounds the maxima over the sub-boxes.
+    is inconclusive) or the enclosure diverged, the initial box is split into ``split**n`` sub-boxes that run
+    as one batch; boxes are then the hulls, atom bounds the maxima over the sub-boxes.
     """
     start = time.perf_counter()
     opts = dict(spec=spec, order=order, cutoff=cutoff, remainder_queue=remainder_queue, state_clip=state_clip,
@@ -520,7 +522,8 @@ def reach(
     b = np.asarray(controller.b)[None]
     res = reach_batch(model, K, b, controller.low, controller.high, init_box, horizon, keep_tms=keep_tms, **opts)
     one = res.item(0)
-    if split is not None and split > 1 and spec is not None and one.status == OK and one.loss > 0:
+    inconclusive = spec is not None and ((one.status == OK and one.loss > 0) or one.status == DIVERGED)
+    if split is not None and split > 1 and inconclusive:
         parts = split_box(init_box, split)
         sub = reach_batch(model, K, b, controller.low, controller.high, parts, horizon, **opts)
         one = _merge(sub, spec)

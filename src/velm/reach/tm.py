@@ -216,7 +216,8 @@ class Basis:
         return TM(np.where(small, 0.0, a.coef), self.up(a.rad + swept))
 
     # ------------------------------------------------------------------ product
-    def mul(self, a: TM, b: TM) -> TM:
+    def mul(self, a: TM, b: TM, bD: tuple[np.ndarray, np.ndarray] | None = None) -> TM:
+        """a * b; ``bD`` optionally passes the precomputed (|b| @ D, its sum) of b (reused by powers)."""
         if self.small:  # gather and scatter as 0/1 matrix products (exact selection; any summation order)
             prod = (a.coef @ self.sel_i) * (b.coef @ self.sel_j)
             c = prod @ self.scatter
@@ -224,9 +225,12 @@ class Basis:
             prod = a.coef[..., self.pi] * b.coef[..., self.pj]
             c = np.add.reduceat(prod, self.starts, axis=-1)
         A = np.abs(a.coef) @ self.D
-        B = np.abs(b.coef) @ self.D
         sa = _sum(A, -1)
-        sb = _sum(B, -1)
+        if bD is None:
+            B = np.abs(b.coef) @ self.D
+            sb = _sum(B, -1)
+        else:
+            B, sb = bD
         trunc = _sum((A @ self.trunc_mask) * B, -1)
         err = self.g_mul * sa * sb
         cross = sa * b.rad + sb * a.rad + a.rad * b.rad
@@ -254,8 +258,11 @@ class Basis:
         pw = cache if cache is not None else []
         if not pw:
             pw.append(F)
-        while len(pw) < upto:
-            pw.append(self.mul(pw[-1], F))
+        if len(pw) < upto:
+            FD = np.abs(F.coef) @ self.D
+            FD = (FD, _sum(FD, -1))
+            while len(pw) < upto:
+                pw.append(self.mul(pw[-1], F, FD))
         return pw
 
     def _series(self, F: TM, mid: np.ndarray, rad: np.ndarray, lagrange: np.ndarray,
@@ -315,7 +322,7 @@ class Basis:
         cache = {} if cache is None else cache
         if "F" not in cache:
             c0, F = self.split_const(t)
-            fmag = self.nonconst_range(F).mag()
+            fmag = self.up(_sum(np.abs(F.coef), -1) + F.rad)  # >= |F| on the domain
             s, c = np.sin(c0), np.cos(c0)
             es, ec = np.abs(s) * _REL + _TINY, np.abs(c) * _REL + _TINY
             big = ~(np.abs(c0) <= _TRIG_MAX)  # do not trust argument reduction there: use [-1, 1]
@@ -349,7 +356,7 @@ class Basis:
 
     def exp(self, t: TM, cache: dict | None = None) -> TM:
         c0, F = self.split_const(t)
-        fmag = self.nonconst_range(F).mag()
+        fmag = self.up(_sum(np.abs(F.coef), -1) + F.rad)  # >= |F| on the domain
         k = self._order(fmag)
         e = np.exp(c0)
         ee = np.abs(e) * _REL + _TINY
@@ -366,7 +373,7 @@ class Basis:
         c0, F = self.split_const(t)
         c0 = np.where(bad, 1.0, c0)
         F = TM(np.where(bad[..., None], 0.0, F.coef), np.where(bad, 0.0, F.rad))
-        fmag = self.nonconst_range(F).mag()
+        fmag = self.up(_sum(np.abs(F.coef), -1) + F.rad)  # >= |F| on the domain
         safe_mig = np.where(bad, 1.0, rng.mig())
         dmag = next_up(1.0 / safe_mig)
         k = self._order(fmag * dmag)
