@@ -57,7 +57,7 @@ class TrainConfig:
     relearn: str = "on_invalid"          #: "on_invalid" (paper Sec. 4) or "always"
     relearn_tolerance: float = 0.0       #: re-learn when the fraction of new transitions outside F exceeds it
     feed_real_to_sac: bool = False       #: also add real transitions to SAC's replay buffer
-    stochastic_exploration: bool = True  #: shielded episodes sample SAC's stochastic policy (paper, footnote 1)
+    stochastic_exploration: bool = False  #: shielded episodes propose samples of SAC's stochastic policy
     verify_retries: int = 2              #: per epoch: after a failed verification, train more and retry
     order: int = 4                       #: Taylor-model order (raised by one on a retry, up to max_order)
     max_order: int = 5
