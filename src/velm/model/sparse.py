@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 import scipy.linalg
 import sympy
 
@@ -224,7 +225,15 @@ def fit_sparse(
 
     Dimensions that the small rungs fit to rounding level stop there. For the others the products and
     rational rungs are built for each state variable alone (trig factors of that variable only; with
-    ``screen_trig_vars``) and for all of them together."""
+    ``screen_trig_vars``) and for all of them together.
+
+    BLAS runs single-threaded here: the least-squares problems are small, and on a busy machine a threaded
+    BLAS made the cart-pole fit 7x slower (1.3 s against 9.9 s on 2 shared cores)."""
+    with threadpool_limits(limits=1):
+        return _fit_sparse(X, Y, names, n_state, cfg, rng, dims)
+
+
+def _fit_sparse(X, Y, names, n_state, cfg, rng, dims):
     n_action = X.shape[1] - n_state
     dims = list(range(Y.shape[1])) if dims is None else list(dims)
     tr, va = split(X.shape[0], 1.0 - cfg.val_fraction, rng)
