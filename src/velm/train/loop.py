@@ -62,9 +62,12 @@ def _seed_everything(seed: int, threads: int) -> np.random.Generator:
 
     import torch
 
+    from threadpoolctl import threadpool_limits
+
     random.seed(seed)
     torch.manual_seed(seed)
     torch.set_num_threads(threads)
+    threadpool_limits(limits=threads)  # BLAS too: small matrices, shared cores
     return np.random.default_rng(seed)
 
 
