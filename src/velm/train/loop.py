@@ -121,6 +121,7 @@ class _Run:
             self.model = SymbolicModel.from_json((rd.path / "models" / f"model_{self.state.model_index}.json").read_text())
         if rd.exists("checkpoint/sac.zip"):
             self.agent = self._load_agent()
+            self._attach_logger()
         if self.state.verified_on_model >= 0 and rd.exists("controllers/latest.json"):
             from velm.control.distill import VerifiedController
 
@@ -153,6 +154,15 @@ class _Run:
             agent.load_replay_buffer(self.rd.path / "checkpoint" / "replay.pkl")
         return agent
 
+    def _attach_logger(self) -> None:
+        """SB3 logs into the run directory (one folder per process session), never into a temporary folder."""
+        from stable_baselines3.common.logger import configure
+
+        k = 0
+        while (self.rd.path / "sac_log" / f"session_{k}").exists():
+            k += 1
+        self.agent.set_logger(configure(str(self.rd.path / "sac_log" / f"session_{k}"), ["csv"]))
+
     def train_sac_on_model(self, steps: int) -> float:
         """Train SAC on the learned model with early stopping on the model's evaluation return; seconds."""
         from stable_baselines3 import SAC
@@ -163,6 +173,7 @@ class _Run:
         env = self._model_env(s.n_envs, self.cfg.seed + 7919 * self.state.epoch)
         if self.agent is None:
             self.agent = SAC("MlpPolicy", env, **self._sac_kwargs())
+            self._attach_logger()
         else:
             self.agent.set_env(env)
         from stable_baselines3.common.vec_env import VecMonitor
@@ -356,6 +367,7 @@ class _Run:
         st, cfg = self.state, self.cfg
         if self.agent is None:
             self.agent = SAC("MlpPolicy", self.env, **self._sac_kwargs())
+            self._attach_logger()
         n = min(cfg.episodes_per_epoch, cfg.real_episodes - st.episodes_done)
         recorder = _EpisodeRecorder(self, n)
         t0 = time.perf_counter()
