@@ -16,7 +16,7 @@ from velm.shield.bench import bench_shield, format_table  # noqa: E402
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--benchmarks", default="pendulum,acc,acc_noise0.02,obstacle,cartpole,lalo")
+    ap.add_argument("--benchmarks", default="pendulum,acc,obstacle,cartpole,lalo")
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("-v", "--verbose", action="store_true")

@@ -1,5 +1,6 @@
 """Time-varying linear controllers and their distillation from a neural policy (Algorithm 3)."""
 
+from velm.control.anchors import blend, fixed_point, lqr_anchors
 from velm.control.distill import (
     DistillConfig,
     SynthesisFailure,
@@ -15,5 +16,5 @@ from velm.control.policy import as_batch_policy, rollout
 __all__ = [
     "TimeVaryingLinear", "DistillConfig", "VerifiedController", "SynthesisFailure", "approximate",
     "approximate_card", "ridge_init", "box_losses", "check_inductive", "inductive_sweep", "as_batch_policy",
-    "rollout",
+    "rollout", "lqr_anchors", "fixed_point", "blend",
 ]

@@ -170,8 +170,13 @@ def identity_coordinates(n: int) -> Coordinates:
     return Coordinates(np.eye(n), None)
 
 
-def modal_coordinates(A_cl: np.ndarray, max_cond: float = 1e4) -> Coordinates:
-    """T = V^-1 for the real modal basis V of the closed-loop matrix (identity if V is ill conditioned)."""
+def modal_coordinates(A_cl: np.ndarray, max_cond: float = 1e4, merge_gap: float = 0.0) -> Coordinates:
+    """T = V^-1 for the real modal basis V of the closed-loop matrix (identity if V is ill conditioned).
+
+    With ``merge_gap`` > 0, two real eigenvalues closer than it share a 2-d block spanned by v1 + v2 and
+    v1 - v2 (their eigenvectors are nearly parallel, so the plain basis is badly conditioned and a box in it
+    wraps badly, as for a complex pair with a tiny imaginary part it is the sum and difference that are
+    well conditioned)."""
     n = A_cl.shape[0]
     w, V = np.linalg.eig(A_cl)
     cols = []
@@ -187,7 +192,15 @@ def modal_coordinates(A_cl: np.ndarray, max_cond: float = 1e4) -> Coordinates:
             used[partner] = True
             cols += [v.real, v.imag]
         else:
-            cols.append(v.real)
+            near = [j for j in np.argsort(np.abs(w - w[k])) if not used[j] and abs(w[j].imag) <= 1e-12
+                    and abs(w[j] - w[k]) < merge_gap]
+            if near:
+                j = near[0]
+                used[j] = True
+                u = V[:, j].real * (1.0 if V[:, j].real @ v.real >= 0 else -1.0)
+                cols += [v.real + u, v.real - u]
+            else:
+                cols.append(v.real)
     Vr = np.stack(cols[:n], axis=1)
     Vr = Vr / np.linalg.norm(Vr, axis=0, keepdims=True)
     if not np.all(np.isfinite(Vr)) or np.linalg.cond(Vr) > max_cond:

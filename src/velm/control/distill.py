@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from velm.control.anchors import blend, box_proxy, lqr_anchors
 from velm.control.coords import Coordinates, closed_loop_matrix, identity_coordinates, modal_coordinates
 from velm.control.inductive import box_losses, check_inductive, inductive_sweep, reach_options
 from velm.control.linear import TimeVaryingLinear
@@ -69,6 +70,13 @@ class DistillConfig:
     search_sets: str = "auto"      # "flowpipe", "inductive" or "auto" (see the module docstring)
     coordinates: str = "modal"     # shield boxes in the closed loop's modal coordinates, or "identity"
     seed: int = 0
+    # safe anchors (velm addition, see docs/shield.md): LQR controllers of the learned model and blends with
+    # theta_LS as alternative starting points of the search
+    anchors: bool = True
+    anchor_r: tuple = (0.01, 0.1, 0.316, 1.0, 10.0)   # R = r I
+    anchor_damping: tuple = (1.0, 10.0)               # Q weight of the actuated states (velocities)
+    blend_ws: tuple = (0.25, 0.5, 0.75, 1.0)          # theta_w = (1 - w) theta_LS + w theta_anchor
+    anchor_checks: int = 8                            # candidates checked on inductive boxes (early exit)
 
     def __post_init__(self) -> None:
         if self.directions < 1 or not (1 <= self.top_b <= self.directions):
@@ -76,6 +84,9 @@ class DistillConfig:
         for name in ("alpha", "nu", "rollouts", "max_seconds"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"distillation {name} must be positive, got {getattr(self, name)}")
+        if self.anchor_checks < 0 or any(not 0.0 < w <= 1.0 for w in self.blend_ws) or \
+                any(not r > 0 for r in self.anchor_r) or any(not q > 0 for q in self.anchor_damping):
+            raise ConfigError("anchor_checks must be >= 0, blend_ws in (0, 1], anchor_r and anchor_damping positive")
         if min(self.max_iters, self.patience, self.ridge, self.lambda0, self.lambda_lr, self.ls_jitter,
                self.ls_copies) < 0:
             raise ConfigError("max_iters, patience, ridge, lambda0, lambda_lr, ls_jitter and ls_copies must be "
@@ -101,7 +112,8 @@ class DistillConfig:
 
 
 _PRESETS: dict[str, dict] = {
-    "cartpole": {"directions": 10, "top_b": 3, "rollouts": 500},
+    # anchor_checks (velm): cartpole's verifiable anchor (r = 10) comes late in the check order
+    "cartpole": {"directions": 10, "top_b": 3, "rollouts": 500, "anchor_checks": 20},
     "cartpole_move": {"directions": 6, "top_b": 3, "alpha": 0.01, "rollouts": 10},
     "cartpole_swing": {"directions": 6, "top_b": 3, "alpha": 3e-4, "rollouts": 10},
 }
@@ -122,6 +134,7 @@ class VerifiedController:
     flowpipe_boxes: np.ndarray | None = None
     coords: Coordinates | None = None           # the boxes are in z = T s (None: in s)
     controller_z: TimeVaryingLinear | None = None  # the verified gains acting on z (K T^-1)
+    start: dict = field(default_factory=dict)   # how the search was initialised (anchors, candidates, choice)
 
     verified = True
 
@@ -147,7 +160,7 @@ class VerifiedController:
                 "controller_z": self.controller_z.to_dict(), "coordinates": self.coords.to_dict(),
                 "boxes": self.boxes.tolist(), "box_loss": self.box_loss.tolist(),
                 "imitation_loss": self.imitation_loss, "history": self.history, "seconds": self.seconds,
-                "reach_calls": self.reach_calls, "iterations": self.iterations}
+                "reach_calls": self.reach_calls, "iterations": self.iterations, "start": self.start}
 
     def save(self, path: str | Path) -> None:
         """Write controller, boxes and statistics as one JSON file (round-trip precision)."""
@@ -164,7 +177,8 @@ class VerifiedController:
         return cls(TimeVaryingLinear.from_dict(d["controller"]), np.array(d["boxes"], float),
                    np.array(d["box_loss"], float), float(d["imitation_loss"]), list(d["history"]),
                    float(d["seconds"]), int(d["reach_calls"]), int(d["iterations"]), None,
-                   Coordinates.from_dict(d["coordinates"]), TimeVaryingLinear.from_dict(d["controller_z"]))
+                   Coordinates.from_dict(d["coordinates"]), TimeVaryingLinear.from_dict(d["controller_z"]),
+                   dict(d.get("start", {})))
 
 
 @dataclass
@@ -178,6 +192,7 @@ class SynthesisFailure:
     seconds: float = 0.0
     reach_calls: int = 0
     iterations: int = 0
+    start: dict = field(default_factory=dict)
 
     verified = False
 
@@ -243,6 +258,7 @@ class _Problem:
         fraction of the spread of all visited states) make the fit a local linearisation of pi_NN."""
         states, actions = rollout(self.model, lambda S, t: self.pi_clipped(S), self.S0, self.H, self.low,
                                   self.high, self.noise, self.state_clip)
+        self.pi_final = states[-1].mean(axis=0)
         cfg = self.cfg
         if cfg.ls_copies > 0 and cfg.ls_jitter > 0:
             spread = states.reshape(-1, states.shape[-1]).std(axis=0)
@@ -253,8 +269,9 @@ class _Problem:
             actions = self.pi_clipped(states)
         return ridge_init(states, actions, cfg.ridge)
 
-    def imitation(self, K: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """L_S for P candidates K (P,H,m,n), b (P,H,m) -> (P,)."""
+    def imitation(self, K: np.ndarray, b: np.ndarray, centres: bool = False):
+        """L_S for P candidates K (P,H,m,n), b (P,H,m) -> (P,); with ``centres`` also the mean rollout state
+        per step and candidate (H+1, P, n)."""
         P = K.shape[0]
         S0 = np.broadcast_to(self.S0, (P,) + self.S0.shape)
         noise = None if self.noise is None else self.noise[:, None]
@@ -267,6 +284,8 @@ class _Problem:
         for t in range(self.H):
             diff = actions[t] - self.pi_clipped(states[t])
             total += np.mean(np.sum(diff * diff, axis=-1), axis=-1)
+        if centres:
+            return total / self.H, states.mean(axis=2)
         return total / self.H
 
     def flowpipe(self, K: np.ndarray, b: np.ndarray):
@@ -304,6 +323,103 @@ class _Problem:
         return res
 
 
+    def sweep_own(self, K: np.ndarray, b: np.ndarray, refs: tuple = ()):
+        """Inductive boxes of ONE candidate (K (1,H,m,n)) in its best coordinates -> (sets, coords): the
+        original ones, the modal coordinates of its own closed loop, then those in ``refs`` (other
+        controllers' modal coordinates: a near-repeated real eigenvalue makes the own basis ill conditioned),
+        stopping at the first that verifies."""
+        n = self.model.n_state
+        ident = identity_coordinates(n)
+        best = (self._sweep(K, b, ident), ident)
+        if best[0].loss[0] == 0.0 or self.cfg.coordinates == "identity" or self.state_clip is not None:
+            return best
+        A = closed_loop_matrix(self.model, K[0], b[0], self.init_box.mean(axis=1), self.low, self.high)
+        tried: list[np.ndarray] = []
+        for coords in (modal_coordinates(A), modal_coordinates(A, merge_gap=0.05), *refs):
+            if coords.identity or any(np.array_equal(coords.T, T) for T in tried):
+                continue
+            tried.append(coords.T)
+            sets = self._sweep(K, b, coords)
+            if sets.loss[0] < best[0].loss[0]:
+                best = (sets, coords)
+            if best[0].loss[0] == 0.0:
+                break
+        return best
+
+    def anchored_start(self, theta_ls: np.ndarray, t_start: float) -> tuple[np.ndarray, dict | None, dict]:
+        """Safe anchors and blends (docs/shield.md): returns the start theta, a verified candidate (or None)
+        and statistics. All blends are evaluated in ONE flowpipe call and one batched imitation rollout; then
+        candidates are checked on their inductive boxes in the order flowpipe-safe by imitation loss, then
+        the rest by the ``box_proxy`` score, stopping at the first verified one or after ``anchor_checks``
+        (theta_LS is checked alone first, when its flowpipe is safe)."""
+        cfg = self.cfg
+        n, m, H = self.model.n_state, len(self.low), self.H
+        stats = {"anchors": 0, "candidates": 1, "checked": 0, "start": "least squares"}
+        # theta_LS first, alone: when it verifies (a well-trained pi_NN) the anchors cost nothing
+        K, b = _unpack(theta_ls[None], H, m, n)
+        res = self.flowpipe(K, b)
+        if float(np.asarray(res.loss, float)[0]) == 0.0:
+            sets, coords = self.sweep_own(K, b)
+            stats["checked"] = 1
+            if float(sets.loss[0]) == 0.0:
+                self.coords = coords
+                LS = self.imitation(K, b)
+                return theta_ls, {"K": K[0].copy(), "b": b[0].copy(), "imitation": float(LS[0]),
+                                  "boxes": sets.boxes[0].copy(), "step_loss": sets.step_loss[0].copy(),
+                                  "flow": np.asarray(res.boxes)[0], "coords": coords, "flow_loss": 0.0}, stats
+        points = [self.init_box.mean(axis=1)]
+        if np.all(np.isfinite(self.pi_final)) and bool(np.all(self.spec.holds(self.pi_final[None]))):
+            points.append(self.pi_final)
+        Ka, ba, infos = lqr_anchors(self.model, points, self.low, self.high, H, cfg.anchor_r, cfg.anchor_damping)
+        stats["anchors"] = len(infos)
+        if not infos:
+            return theta_ls, None, stats
+        cands, labels = blend(theta_ls, np.stack([_pack(k, bb) for k, bb in zip(Ka, ba)]), cfg.blend_ws)
+        stats["candidates"] = len(cands)
+        K, b = _unpack(cands, H, m, n)
+        LS, centres = self.imitation(K, b, centres=True)
+        res = self.flowpipe(K, b)
+        FL = np.where(np.isfinite(np.asarray(res.loss, float)), np.asarray(res.loss, float), np.inf)
+        proxy = box_proxy(self.model, K, b, self.init_box, self.low, self.high, self.spec, centres)
+        safe = np.flatnonzero(FL == 0.0)
+        rest = np.flatnonzero(FL > 0.0)
+        # flowpipe-safe ones by imitation loss; then by the linear box-sweep score (the flowpipe loss of noisy
+        # models is dominated by the wrapping of the accumulated eps and ranks badly)
+        order = list(safe[np.argsort(LS[safe], kind="stable")]) + \
+            list(rest[np.lexsort((LS[rest], FL[rest], proxy[rest]))])
+        best_loss, best_i = np.inf, int(order[0])
+        A_ls = closed_loop_matrix(self.model, K[0], b[0], self.init_box.mean(axis=1), self.low, self.high)
+        refs = (modal_coordinates(A_ls),)
+        budget = cfg.anchor_checks + stats["checked"]
+        for i in order:
+            if i == 0 and stats["checked"]:
+                continue               # theta_LS was checked above
+            if stats["checked"] >= budget or time.perf_counter() - t_start > cfg.max_seconds:
+                break
+            sets, coords = self.sweep_own(K[i:i + 1], b[i:i + 1], refs)
+            stats["checked"] += 1
+            loss = float(sets.loss[0])
+            log.debug("anchor check %d: candidate %s, flowpipe loss %.3g, proxy %.3g, box loss %.3g, %.1f s",
+                      stats["checked"], labels[i], FL[i], proxy[i], loss, time.perf_counter() - t_start)
+            if loss < best_loss:
+                best_loss, best_i = loss, int(i)
+            if loss == 0.0:
+                a, w = labels[i]
+                stats["start"] = "least squares" if a < 0 else f"blend w={w:g} with LQR {infos[a]}"
+                self.coords = coords
+                verified = {"K": K[i].copy(), "b": b[i].copy(), "imitation": float(LS[i]),
+                            "boxes": sets.boxes[0].copy(), "step_loss": sets.step_loss[0].copy(),
+                            "flow": np.asarray(res.boxes)[i], "coords": coords, "flow_loss": float(FL[i])}
+                log.info("anchored start: %s (imitation %.4g, %d of %d candidates checked)", stats["start"],
+                         LS[i], stats["checked"], len(cands))
+                return cands[i].copy(), verified, stats
+        a, w = labels[best_i]
+        stats["start"] = "least squares" if a < 0 else f"unverified blend w={w:g} with LQR {infos[a]}"
+        log.info("anchored start: none verified (%d checked); starting from %s, safety loss %.4g",
+                 stats["checked"], stats["start"], best_loss)
+        return cands[best_i].copy(), None, stats
+
+
 def _pack(K: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.concatenate([K.reshape(-1), b.reshape(-1)])
 
@@ -337,11 +453,18 @@ def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any,
 
     K0, b0 = prob.ls_init()
     theta = _pack(K0, b0)
-    lam = cfg.lambda0
-    mode = "inductive" if cfg.search_sets == "inductive" else "flowpipe"
-    history: list[dict] = []
     best: dict | None = None          # best verified candidate (lowest L_S)
     stale = 0                          # iterations since the best verified L_S last improved
+    start_stats: dict = {}
+    if cfg.anchors:
+        theta, best, start_stats = prob.anchored_start(theta, t_start)
+        if best is not None:
+            stale = -1                 # the search still takes at least one step from a verified start
+    lam = cfg.lambda0
+    mode = "inductive" if cfg.search_sets == "inductive" else "flowpipe"
+    if best is not None and best["flow_loss"] > 0.0 and cfg.search_sets == "auto":
+        mode = "inductive"             # verified on its boxes but not on the flowpipe: search on the boxes
+    history: list[dict] = []
     last_safety = np.inf
     N, top_b = cfg.directions, cfg.top_b
     iterations = 0
@@ -387,7 +510,7 @@ def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any,
                 improved = best is None or best["imitation"] - LS[0] > cfg.rtol * best["imitation"] + cfg.atol
                 best = {"K": K[0].copy(), "b": b[0].copy(), "imitation": float(LS[0]),
                         "boxes": centre_sets.boxes[0].copy(), "step_loss": centre_sets.step_loss[0].copy(),
-                        "flow": flow_boxes}
+                        "flow": flow_boxes, "coords": prob.coords}
         if best is not None:
             stale = 0 if improved else stale + 1
             if stale >= cfg.patience:
@@ -417,10 +540,10 @@ def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any,
                   f"or a model with a smaller eps.")
         K, b = _unpack(theta, H, m, n)
         return SynthesisFailure(reason, TimeVaryingLinear(K, b, low, high), last_safety, history, seconds,
-                                prob.reach_calls, iterations)
+                                prob.reach_calls, iterations, start_stats)
 
     ctrl = TimeVaryingLinear(best["K"], best["b"], low, high)
-    coords = prob.coords
+    coords = best["coords"]
     ctrl_z = TimeVaryingLinear(coords.gains(best["K"]), best["b"], low, high)
     boxes = best["boxes"]
     ok, bad = check_inductive(model, ctrl_z, boxes, prob.reach_kw, coords)
@@ -430,11 +553,12 @@ def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any,
     if not ok or np.any(bl[1:] > 0):
         reason = (f"the final boxes failed the independent re-check (non-inductive steps {bad.tolist()[:10]}, "
                   f"max box loss {float(np.max(bl[1:])):.3g}); this indicates an inconsistent reachability result")
-        return SynthesisFailure(reason, ctrl, float(np.max(bl[1:])), history, seconds, prob.reach_calls, iterations)
+        return SynthesisFailure(reason, ctrl, float(np.max(bl[1:])), history, seconds, prob.reach_calls, iterations,
+                                start_stats)
     log.info("verified after %d iteration(s), %.2f s, %d reach calls, L_S=%.4g", iterations, seconds,
              prob.reach_calls, best["imitation"])
     return VerifiedController(ctrl, boxes, bl, best["imitation"], history, seconds, prob.reach_calls, iterations,
-                              best["flow"], coords, ctrl_z)
+                              best["flow"], coords, ctrl_z, start_stats)
 
 
 def approximate_card(card, model, policy: Any, *, config: DistillConfig | None = None,

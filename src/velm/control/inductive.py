@@ -92,7 +92,7 @@ def inductive_sweep(model, K: np.ndarray, b: np.ndarray, low: np.ndarray, high: 
         model = coords.model(model)
         K = coords.gains(K)
         init_box = coords.to_z(init_box)
-    boxes = np.empty((P, H + 1, n, 2))
+    boxes = np.full((P, H + 1, n, 2), np.nan)
     boxes[:, 0] = init_box
     ok = np.ones(P, dtype=bool)
     calls = 0
@@ -105,6 +105,8 @@ def inductive_sweep(model, K: np.ndarray, b: np.ndarray, low: np.ndarray, high: 
         finite = np.all(np.isfinite(nxt), axis=(-2, -1))
         ok &= status_ok & finite
         boxes[:, i + 1] = np.where(ok[:, None, None], nxt, np.nan)
+        if not ok.any():
+            break                  # every sweep diverged: the remaining steps cannot change the result
     step_loss = np.full((P, H + 1), np.inf)
     s_boxes = boxes if coords is None else coords.to_s(np.where(ok[:, None, None, None], boxes, 0.0))
     step_loss[ok] = box_losses(spec, s_boxes[ok])

@@ -38,7 +38,7 @@ GOALS: dict[str, Sequence[float]] = {
     "cartpole_swing": (0.0, 0.0, 0.0, 0.0),
 }
 
-#: extra rows: a benchmark with card overrides (acc's lead-car noise makes the original unverifiable here)
+#: extra rows: a benchmark with card overrides (acc with 25x less lead-car noise, for comparison)
 VARIANTS: dict[str, tuple[str, dict]] = {
     "acc_noise0.02": ("acc", {"noise": {"w": {"kind": "normal", "scale": 0.02}}}),
 }
@@ -153,7 +153,7 @@ def bench_shield(names: Sequence[str] | None = None, episodes: int = 100, seed: 
     from velm.control.distill import approximate_card
     from velm.shield.shield import Shield
     rows = []
-    for name in names or ("pendulum", "acc", "acc_noise0.02", "obstacle", "cartpole", "lalo"):
+    for name in names or ("pendulum", "acc", "obstacle", "cartpole", "lalo"):
         if name in VARIANTS:
             base, overrides = VARIANTS[name]
             card = vb.card(base).with_overrides(**overrides)

@@ -1,0 +1,177 @@
+"""Safe anchors for Algorithm 3: stabilising LQR controllers of the LEARNED model, and blends with theta_LS.
+
+A partly trained pi_NN gives a least-squares controller theta_LS that is often unverifiable, and a random search
+with the artifact's small step rarely repairs it within a few iterations. This module supplies other starting
+points for the same search: the LQR gains of the model's linearisation at an equilibrium (joint fixed point
+(s*, u*) of the model near an operating point) for a geometric range of control weights R = r * I (small r:
+aggressive feedback, which noise needs), and the blends theta_w = (1 - w) theta_LS + w theta_anchor.
+
+Nothing here is trusted: every candidate is verified by the caller (flowpipe, then inductive boxes).
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any, Sequence
+
+import numpy as np
+import scipy.optimize
+
+from velm.control.lqr import dlqr, linearise
+from velm.errors import ConfigError
+
+__all__ = ["fixed_point", "lqr_anchors", "blend"]
+
+log = logging.getLogger(__name__)
+
+
+def fixed_point(model: Any, s_guess: np.ndarray, u_guess: np.ndarray, low: np.ndarray, high: np.ndarray,
+                tol: float = 1e-8) -> tuple[np.ndarray, np.ndarray] | None:
+    """(s*, u*) with f(s*, u*) = s* near (s_guess, u_guess), u* inside [low, high]; None if there is none.
+
+    A learned model rarely has an exact equilibrium at u = 0 (fitted biases), so the action is a free unknown
+    too; a small pull toward the guess picks the nearest fixed point when there is a continuum of them.
+    """
+    n = model.n_state
+    s_guess = np.asarray(s_guess, float)
+    u_guess = np.clip(np.asarray(u_guess, float), low, high)
+    scale_s = np.maximum(np.abs(s_guess), 1.0)
+    scale_u = np.maximum(np.asarray(high, float) - np.asarray(low, float), 1e-6)
+
+    def resid(z: np.ndarray) -> np.ndarray:
+        s, u = z[:n], z[n:]
+        with np.errstate(all="ignore"):
+            r = model.predict(s[None], u[None])[0] - s
+        return np.concatenate([r, 1e-4 * (s - s_guess) / scale_s, 1e-4 * (u - u_guess) / scale_u])
+
+    z0 = np.concatenate([s_guess, u_guess])
+    lb = np.concatenate([np.full(n, -np.inf), low])
+    ub = np.concatenate([np.full(n, np.inf), high])
+    try:
+        sol = scipy.optimize.least_squares(resid, z0, bounds=(lb, ub), xtol=1e-14, ftol=1e-14, max_nfev=200)
+    except (ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
+        log.debug("fixed point search failed: %s", exc)
+        return None
+    # polish without the pull (it biases the fixed point by ~1e-4 of the residual scale)
+    try:
+        sol = scipy.optimize.least_squares(lambda z: resid(z)[:n], sol.x, bounds=(lb, ub), xtol=1e-15,
+                                           ftol=1e-15, gtol=1e-15, max_nfev=50)
+    except (ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
+        log.debug("fixed point polish failed: %s", exc)
+        return None
+    s, u = sol.x[:n], sol.x[n:]
+    with np.errstate(all="ignore"):
+        err = model.predict(s[None], u[None])[0] - s
+    if not np.all(np.isfinite(err)) or np.max(np.abs(err)) > tol * max(1.0, float(np.max(np.abs(s)))):
+        return None
+    return s, u
+
+
+def lqr_anchors(model: Any, points: Sequence[np.ndarray], low: np.ndarray, high: np.ndarray, horizon: int,
+                weights: Sequence[float], damping: Sequence[float] = (1.0,),
+                u_guess: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, list[dict]]:
+    """Constant-gain LQR controllers u = u* - K (s - s*) at fixed points of the model near ``points``.
+
+    R = r * I for r in ``weights``; Q = diag(q) with q_i = rho for the actuated states (rows of the
+    linearisation's B that are not 0: the velocities of Euler mechanics) and 1 for the others, for rho in
+    ``damping`` (rho > 1 asks for strong velocity feedback, which bounded noise on the velocities needs).
+    Returns K (P, H, m, n), b (P, H, m) in the TimeVaryingLinear convention a = K_t s + b_t, and one info dict
+    per anchor.
+    """
+    n, m = model.n_state, model.n_action
+    low = np.broadcast_to(np.asarray(low, float), (m,))
+    high = np.broadcast_to(np.asarray(high, float), (m,))
+    u0 = np.clip(np.zeros(m), low, high) if u_guess is None else np.asarray(u_guess, float)
+    Ks, bs, infos = [], [], []
+    seen: list[np.ndarray] = []
+    for p in points:
+        fp = fixed_point(model, np.asarray(p, float), u0, low, high)
+        if fp is None:
+            log.debug("no fixed point of the model near %s", np.asarray(p).tolist())
+            continue
+        s_eq, u_eq = fp
+        if any(np.allclose(s_eq, q, rtol=1e-6, atol=1e-9) for q in seen):
+            continue
+        seen.append(s_eq)
+        try:
+            A, B, _ = linearise(model, s_eq, u_eq)
+        except (TypeError, ValueError) as exc:  # a non-differentiable or non-real point
+            log.debug("linearisation at %s failed: %s", s_eq.tolist(), exc)
+            continue
+        actuated = np.any(np.abs(B) > 1e-12 * max(1.0, float(np.max(np.abs(B)))), axis=1)
+        for rho, r in ((rho, r) for rho in damping for r in weights):
+            Q = np.diag(np.where(actuated, rho, 1.0))
+            try:
+                G = dlqr(A, B, Q, r * np.eye(m))
+            except ConfigError as exc:
+                log.debug("no LQR gain at %s, r=%g: %s", s_eq.tolist(), r, exc)
+                continue
+            if not np.all(np.isfinite(G)):
+                continue
+            Ks.append(np.broadcast_to(-G, (horizon, m, n)))
+            bs.append(np.broadcast_to(u_eq + G @ s_eq, (horizon, m)))
+            infos.append({"point": s_eq.tolist(), "u": u_eq.tolist(), "r": float(r), "rho": float(rho)})
+    if not Ks:
+        return np.empty((0, horizon, m, n)), np.empty((0, horizon, m)), []
+    return np.stack(Ks), np.stack(bs), infos
+
+
+def blend(theta_ls: np.ndarray, anchors: np.ndarray, ws: Sequence[float]) -> tuple[np.ndarray, list[tuple]]:
+    """theta_w = (1 - w) theta_LS + w theta_a for every anchor a and w in ``ws``; theta_LS itself first, once.
+
+    Returns (C, d) candidates and a label (anchor index or -1, w) per row."""
+    rows = [theta_ls]
+    labels: list[tuple] = [(-1, 0.0)]
+    for a, theta_a in enumerate(anchors):
+        for w in ws:
+            if w <= 0.0:
+                continue
+            rows.append((1.0 - w) * theta_ls + w * theta_a)
+            labels.append((a, float(w)))
+    return np.stack(rows), labels
+
+
+def box_proxy(model: Any, K: np.ndarray, b: np.ndarray, init_box: np.ndarray, low: np.ndarray, high: np.ndarray,
+              spec: Any, centres: np.ndarray) -> np.ndarray:
+    """A cheap, NOT sound, ranking score of how likely candidates are to pass the inductive-box check.
+
+    Mimics the box sweep on the linearisation (A, B) at the initial box's centre: z-box radii in the modal
+    coordinates of each candidate's mean closed loop grow as r' = |T A_t T^-1| r + |T| eps, around the nominal
+    rollouts ``centres`` (H+1, P, n). Score = max over steps of the formula loss of the s-boxes plus the amount
+    by which the action range exceeds the bounds (saturation breaks the linear picture). K (P, H, m, n).
+    """
+    P, H, m, n = K.shape
+    c0 = init_box.mean(axis=1)
+    u0 = np.clip(np.zeros(m), low, high)
+    try:
+        A, B, _ = linearise(model, c0, u0)
+    except (TypeError, ValueError):
+        return np.zeros(P)
+    eps = np.asarray(model.eps, float)
+    Acl = A[None, None] + np.einsum("nm,phmk->phnk", B, K)            # (P, H, n, n)
+    Tm = np.empty((P, n, n))
+    Ti = np.empty((P, n, n))
+    for p in range(P):
+        w, V = np.linalg.eig(Acl[p].mean(axis=0))
+        V = np.real(V) + np.imag(V)  # a real basis spanning the same (conjugate-pair) subspaces
+        if not np.all(np.isfinite(V)) or np.linalg.cond(V) > 1e6:
+            V = np.eye(n)
+        Ti[p], Tm[p] = V, np.linalg.inv(V)
+    r = np.einsum("pij,j->pi", np.abs(Tm), (init_box[:, 1] - init_box[:, 0]) / 2)
+    e_z = np.einsum("pij,j->pi", np.abs(Tm), eps)
+    span = (high - low) / 2
+    score = np.zeros(P)
+    with np.errstate(all="ignore"):
+        for t in range(H):
+            Az = np.einsum("pij,pjk,pkl->pil", Tm, Acl[:, t], Ti)
+            r = np.einsum("pij,pj->pi", np.abs(Az), r) + e_z
+            rad_s = np.einsum("pij,pj->pi", np.abs(Ti), r)
+            c = centres[t + 1]
+            u_rad = np.einsum("pmn,pn->pm", np.abs(K[:, t]), rad_s)
+            u_c = np.einsum("pmn,pn->pm", K[:, t], c) + b[:, t]
+            sat = np.max(np.maximum(np.abs(u_c - (low + high) / 2) + u_rad - span, 0.0) / span, axis=-1)
+            lo, hi = c - rad_s, c + rad_s
+            bad = ~np.all(np.isfinite(lo) & np.isfinite(hi), axis=-1)
+            loss = np.asarray(spec.box_loss(np.where(bad[:, None], 0, lo), np.where(bad[:, None], 0, hi)), float)
+            score = np.maximum(score, np.where(bad, np.inf, loss + sat))
+    return np.where(np.isfinite(score), score, np.inf)
