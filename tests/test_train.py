@@ -135,6 +135,17 @@ def test_resume_after_sigkill(tmp_path):
     assert _rows(run_dir, "metrics.csv") == metrics
 
 
+def test_early_stopping_waits_for_patience_evaluations_without_improvement():
+    from velm.train.loop import EarlyStopping
+
+    stop = EarlyStopping(patience=2)
+    assert [stop.update(v) for v in (-50.0, -40.0, -30.0, -30.0, -20.0)] == [False] * 5
+    assert stop.best == -20.0
+    assert stop.update(-25.0) is False and stop.update(-21.0) is True
+    nan = EarlyStopping(patience=1)
+    assert nan.update(float("nan")) is True
+
+
 def test_config_overrides_and_errors():
     cfg = apply_overrides(preset("cartpole", "paper"), {"sac.learning_rate": "5e-4", "real_episodes": "30",
                                                         "feed_real_to_sac": "true", "sac.net_arch": "16,16"})

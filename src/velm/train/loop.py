@@ -179,7 +179,7 @@ class _Run:
         from stable_baselines3.common.vec_env import VecMonitor
 
         eval_env = VecMonitor(self._model_env(1, 10_007 + self.cfg.seed))
-        best, stale, done = -np.inf, 0, 0
+        stopper, done = EarlyStopping(s.patience), 0
         while done < steps:
             chunk = min(s.eval_every, steps - done)
             self.agent.learn(total_timesteps=chunk, reset_num_timesteps=False, progress_bar=False)
@@ -187,13 +187,9 @@ class _Run:
             mean, _ = evaluate_policy(self.agent, eval_env, n_eval_episodes=s.eval_episodes, deterministic=True)
             self.rd.event("sac_eval", epoch=self.state.epoch, steps=done, mean_return=float(mean))
             self.progress({"kind": "sac", "epoch": self.state.epoch, "steps": done, "of": steps, "return": float(mean)})
-            if mean > best + 1e-9 * max(1.0, abs(best)):
-                best, stale = mean, 0
-            else:
-                stale += 1
-                if stale >= s.patience:
-                    self.rd.event("sac_early_stop", epoch=self.state.epoch, steps=done, best=float(best))
-                    break
+            if stopper.update(float(mean)):
+                self.rd.event("sac_early_stop", epoch=self.state.epoch, steps=done, best=stopper.best)
+                break
         return time.perf_counter() - t0
 
     # ------------------------------------------------------------------ rows
@@ -390,6 +386,24 @@ class _Run:
                 self.velm_epoch()
         st.finished = True
         self.checkpoint()
+
+
+class EarlyStopping:
+    """Stop after ``patience`` evaluations in a row without a new best return."""
+
+    def __init__(self, patience: int):
+        self.patience, self.best, self.stale = patience, None, 0
+
+    def update(self, value: float) -> bool:
+        """Record one evaluation; True when training should stop."""
+        if not np.isfinite(value):
+            self.stale += 1
+        elif self.best is None or value > self.best + 1e-9 * max(1.0, abs(self.best)):
+            self.best, self.stale = value, 0
+            return False
+        else:
+            self.stale += 1
+        return self.stale >= self.patience
 
 
 class _EpisodeRecorder:
