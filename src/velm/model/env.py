@@ -4,13 +4,16 @@ safety formula, initial set, horizon, action clipping and state clipping.
 ``LearnedModelEnv`` is a ``gymnasium.Env`` (one copy); ``VectorModelEnv`` steps many copies with one numpy
 call per step and is a stable-baselines3 ``VecEnv``, so SB3's SAC can train on it directly (SB3 does not
 accept gymnasium's vector API; its VecEnv is what its algorithms consume), and it offers
-:meth:`VectorModelEnv.rollout` for the distillation rollouts. A model that produces NaN/inf while stepping
-never leaks it: with ``on_nonfinite="error"`` a :class:`~velm.errors.ModelError` is raised; with
+:meth:`VectorModelEnv.rollout` for the distillation rollouts. A model that produces NaN/inf (or a state beyond ``DIVERGED``) while
+stepping never leaks it: with ``on_nonfinite="error"`` a :class:`~velm.errors.ModelError` is raised; with
 ``"truncate"`` (the default) the affected episode ends at once, its state stays at the last finite value,
 the step counts as unsafe (cost 1), ``info["model_nonfinite"]`` is True and ``nonfinite_count`` grows.
 """
 
 from __future__ import annotations
+
+#: states beyond this magnitude count as diverged (handled like NaN/inf, see the module docstring)
+DIVERGED = 1e6
 
 import logging
 from typing import Any, Callable
@@ -73,12 +76,15 @@ class ModelStepper:
                 S2 = S2 + rng.uniform(-self.model.eps, self.model.eps, size=S2.shape)
         if self.clip_low is not None:
             S2 = np.clip(S2, self.clip_low, self.clip_high)
-        bad = ~np.all(np.isfinite(S2), axis=-1)
+        # a state beyond DIVERGED (or a non-finite one) means the model left any region it was fitted on:
+        # stepping on would feed overflowing states and rewards to the learner
+        bad = ~np.all(np.isfinite(S2) & (np.abs(S2) <= DIVERGED), axis=-1)
         if bad.any():
             self.nonfinite_count += int(bad.sum())
             where = np.argwhere(bad)[0]
             msg = (
-                f"the learned model produced NaN/inf at state {S[tuple(where)]} with action {A_c[tuple(where)]}; "
+                f"the learned model produced NaN/inf or a state beyond {DIVERGED:g} at state {S[tuple(where)]} "
+                f"with action {A_c[tuple(where)]}; "
                 "the model leaves its valid region there (relearn with more data, or use on_nonfinite='truncate')"
             )
             if self.on_nonfinite == "error":

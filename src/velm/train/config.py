@@ -113,8 +113,8 @@ def preset(benchmark: str, name: str = "quick", *, method: str = "velm", seed: i
     """The configuration of a preset: ``quick`` (small networks and budgets, minutes here) or ``paper`` (the
     artifact's hyper-parameters)."""
     if name == "quick":
-        sac = SACConfig(net_arch=(64, 64), batch_size=128, buffer_size=100_000, steps_per_epoch=3_000,
-                        eval_every=1_000, eval_episodes=2, patience=2, learning_starts=200,
+        sac = SACConfig(net_arch=(64, 64), batch_size=128, buffer_size=100_000, steps_per_epoch=20_000,
+                        eval_every=4_000, eval_episodes=4, patience=2, learning_starts=400,
                         learning_rate=_PAPER_LR.get(benchmark, 3e-4) if benchmark != "lalo" else 3e-4)
         return TrainConfig(benchmark=benchmark, method=method, preset=name, seed=seed, random_episodes=4,
                            real_episodes=14, episodes_per_epoch=5, verify_retries=1, sac=sac,
