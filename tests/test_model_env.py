@@ -180,3 +180,19 @@ def test_needs_relearn_rule_uses_a_binomial_slack():
     assert needs_relearn(mk(1000, 12, 0.01), confidence=0.0)  # no slack: any excess counts
     assert needs_relearn(mk(10, 1, None))  # no claim: any transition outside F
     assert not needs_relearn(mk(0, 0, 0.01))
+
+
+def test_diverging_model_state_is_truncated_before_it_overflows():
+    """A finite but exploding state (lalo under saturated actions) must not reach the learner."""
+    from velm.model.env import DIVERGED
+
+    c = card("pendulum")
+    exploding = _model(c, ["theta + 0.02*omega", "1000*omega + 1"])
+    env = LearnedModelEnv(exploding, c, seed=0)
+    env.reset(seed=0)
+    for t in range(c.horizon):
+        s, r, term, trunc, info = env.step(np.zeros(1))
+        assert np.all(np.abs(s) <= DIVERGED) and np.isfinite(r)
+        if trunc:
+            break
+    assert info["model_nonfinite"] and t < 5
