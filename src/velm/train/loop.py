@@ -367,7 +367,18 @@ class _Run:
         n = min(cfg.episodes_per_epoch, cfg.real_episodes - st.episodes_done)
         recorder = _EpisodeRecorder(self, n)
         t0 = time.perf_counter()
-        self.agent.learn(total_timesteps=n * self.card.horizon, reset_num_timesteps=False, callback=recorder.callback())
+        try:
+            self.agent.learn(total_timesteps=n * self.card.horizon, reset_num_timesteps=False,
+                             callback=recorder.callback())
+        except ValueError as exc:  # torch refuses NaN parameters of the action distribution
+            if "nan" not in str(exc).lower():
+                raise
+            self.rd.event("sac_diverged", epoch=st.epoch, episodes_done=st.episodes_done)
+            raise VelmError(
+                f"unshielded SAC diverged in the real {self.card.name} environment after "
+                f"{st.episodes_done} episodes: the network produced NaN, because the real states (and rewards) "
+                "grew without bound under its actions. The metrics written so far are kept in the run directory."
+            ) from exc
         self.write_epoch({"network_seconds": time.perf_counter() - t0, "verification": "n/a (unshielded SAC)",
                           "order": "", "note": "sac baseline"})
         st.epoch += 1
