@@ -65,17 +65,43 @@ def _projection_dims(card) -> tuple[int, int]:
     return (dims[0], dims[1]) if len(dims) == 2 else (0, 0)
 
 
+def _set_polygons(boxes: np.ndarray, T: np.ndarray | None, i: int, j: int) -> list[np.ndarray]:
+    """The sets {s : T s in B} (B a box; T = identity when None) projected on state variables i, j: the convex
+    hull of the projected vertices of each parallelotope."""
+    from itertools import product
+
+    from scipy.spatial import ConvexHull
+
+    n = boxes.shape[1]
+    corners = np.array(list(product((0, 1), repeat=n)), dtype=int)  # (2^n, n)
+    Tinv = None if T is None else np.linalg.inv(T)
+    polys = []
+    for B in boxes:
+        Z = np.where(corners == 0, B[:, 0], B[:, 1])
+        S = Z if Tinv is None else Z @ Tinv.T
+        P = S[:, [i, j]]
+        try:
+            hull = ConvexHull(P)
+            polys.append(P[hull.vertices])
+        except Exception:  # a flat set (zero width in the plane): draw its bounding segment
+            polys.append(np.array([P.min(0), [P.max(0)[0], P.min(0)[1]], P.max(0), [P.min(0)[0], P.max(0)[1]]]))
+    return polys
+
+
 def plot_boxes(card, boxes: np.ndarray, trajectories: list[np.ndarray], interventions: list[np.ndarray],
-               out: Path, title: str) -> Path:
-    """The verified boxes projected on two state variables, shielded real trajectories, intervention points."""
+               out: Path, title: str, T: np.ndarray | None = None) -> Path:
+    """The verified sets projected on two state variables, shielded real trajectories, intervention points.
+
+    The shield's sets are {s : T s in B_i} for boxes B_i in coordinates z = T s (T = identity when the
+    distillation kept the original coordinates); they are drawn as the projections of those parallelotopes."""
     plt = _mpl()
     i, j = _projection_dims(card)
     fig, ax = plt.subplots(figsize=(6, 5), dpi=110)
-    from matplotlib.patches import Rectangle
+    from matplotlib.patches import Polygon
 
-    for B in boxes:
-        ax.add_patch(Rectangle((B[i, 0], B[j, 0]), B[i, 1] - B[i, 0], B[j, 1] - B[j, 0], fc="#9ee09e", ec="none",
-                               alpha=0.35))
+    for poly in _set_polygons(np.asarray(boxes, dtype=float), T, i, j):
+        ax.add_patch(Polygon(poly, closed=True, fc="#9ee09e", ec="none", alpha=0.35))
+    ax.autoscale_view()
     for k, (traj, iv) in enumerate(zip(trajectories, interventions)):
         ax.plot(traj[:, i], traj[:, j], "-", lw=0.9, color="#1f77b4", label="shielded real episodes" if k == 0 else None)
         if np.any(iv):
@@ -96,7 +122,7 @@ def plot_boxes(card, boxes: np.ndarray, trajectories: list[np.ndarray], interven
         if bad.any():
             ax.contourf(gx, gy, bad.astype(float), levels=[0.5, 1.5], colors=["#e57373"], alpha=0.45)
             ax.plot([], [], "s", color="#e57373", label="unsafe")
-    ax.plot([], [], "s", color="#9ee09e", label="verified boxes")
+    ax.plot([], [], "s", color="#9ee09e", label="verified sets (inductive)")
     ax.set_xlabel(card.state_names[i])
     ax.set_ylabel(card.state_names[j])
     ax.legend(frameon=False, fontsize=8, loc="best")
@@ -120,6 +146,9 @@ def plot_run(rd, run: Any) -> list[Path]:
         with np.load(traj_file) as z:
             trajs = [z[k] for k in sorted(z.files) if k.startswith("states_")]
             ivs = [z[k] for k in sorted(z.files) if k.startswith("intervened_")]
+        coords = getattr(run.verified, "coords", None)
+        T = None if coords is None or getattr(coords, "identity", True) else np.asarray(coords.T, dtype=float)
         out.append(plot_boxes(run.card, np.asarray(run.verified.boxes), trajs, ivs,
-                              rd.path / "plots" / "boxes.png", f"{run.card.name}: verified boxes and shielded episodes"))
+                              rd.path / "plots" / "boxes.png", f"{run.card.name}: verified sets and shielded episodes",
+                              T=T))
     return out
