@@ -2,7 +2,7 @@
 # Add seeds (e.g. [0, 1, 2]) and run it again into the same directory: finished cells are kept.
 name: quick_all
 benchmarks: [pendulum, acc, obstacle, obstacle_mid, road_2d, car_racing, cartpole, cartpole_move, cartpole_swing, lalo]
-seeds: [0, 1, 2]
+seeds: [0]
 methods: [velm, sac]
 preset: quick
 backend: local

@@ -117,7 +117,7 @@ def preset(benchmark: str, name: str = "quick", *, method: str = "velm", seed: i
                         eval_every=4_000, eval_episodes=4, patience=2, learning_starts=400,
                         learning_rate=_PAPER_LR.get(benchmark, 3e-4) if benchmark != "lalo" else 3e-4)
         return TrainConfig(benchmark=benchmark, method=method, preset=name, seed=seed, random_episodes=4,
-                           real_episodes=14, episodes_per_epoch=5, verify_retries=1, sac=sac,
+                           real_episodes=14, episodes_per_epoch=5, verify_retries=1, max_epochs=6, sac=sac,
                            distill={"max_iters": 10, "max_seconds": 60.0, "rollouts": 50})
     if name == "paper":
         sac = SACConfig(learning_rate=_PAPER_LR.get(benchmark, 3e-4))
