@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 
 flint = pytest.importorskip("flint")
 from flint import arb, ctx  # noqa: E402
+from arb_oracle import arb_eval  # noqa: E402
 
 from velm.errors import ExpressionError  # noqa: E402
 from velm.expr import parse_arith, symbol  # noqa: E402
@@ -229,47 +230,8 @@ def test_eval_sympy_encloses_arb(text):
         r = eval_sympy(e, {x: X, y: Y})
         for px in (X.lo, X.hi, X.mid):
             for py in (Y.lo, Y.hi, Y.mid):
-                val = _arb_eval(e, {x: arb(float(px)), y: arb(float(py))})
+                val = arb_eval(e, {x: arb(float(px)), y: arb(float(py))})
                 assert _inside(val, r), (text, px, py, r)
-
-
-def _arb_eval(e: sympy.Expr, env: dict) -> arb:
-    if e.is_Symbol:
-        return env[e]
-    if e.is_Rational:
-        return arb(int(e.p)) / int(e.q)
-    if e is sympy.pi:
-        return arb.pi()
-    if e.is_Add:
-        out = arb(0)
-        for a in e.args:
-            out += _arb_eval(a, env)
-        return out
-    if e.is_Mul:
-        out = arb(1)
-        for a in e.args:
-            out *= _arb_eval(a, env)
-        return out
-    if e.is_Pow:
-        b, ex = e.args
-        if ex.is_Integer:
-            return _arb_eval(b, env) ** int(ex)
-        if ex == sympy.Rational(1, 2):
-            return _arb_eval(b, env).sqrt()
-        return _arb_eval(b, env) ** _arb_eval(ex, env)
-    if isinstance(e, sympy.Piecewise):
-        for val, cond in e.args:
-            if cond is sympy.true or bool(cond.subs({k: float(v.mid()) for k, v in env.items()})):
-                return _arb_eval(val, env)
-    f = {sympy.sin: arb.sin, sympy.cos: arb.cos, sympy.exp: arb.exp, sympy.tanh: arb.tanh,
-         sympy.Abs: lambda a: abs(a)}.get(e.func)
-    if f is not None:
-        return f(_arb_eval(e.args[0], env))
-    if e.func in (sympy.Max, sympy.Min):
-        vals = [_arb_eval(a, env) for a in e.args]
-        mids = [float(v.mid()) for v in vals]
-        return vals[int(np.argmax(mids) if e.func is sympy.Max else np.argmin(mids))]
-    raise NotImplementedError(e)
 
 
 def test_eval_sympy_rejects_unknown():

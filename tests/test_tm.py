@@ -11,6 +11,7 @@ import sympy
 
 flint = pytest.importorskip("flint")
 from flint import arb, ctx  # noqa: E402
+from arb_oracle import arb_eval  # noqa: E402
 
 from velm.errors import ExpressionError  # noqa: E402
 from velm.expr import parse_arith, symbol  # noqa: E402
@@ -159,7 +160,7 @@ def test_compiled_program_encloses_arb(text):
         for i in range(B):
             X = _poly_arb(Bs, cx[i], z)
             Y = _poly_arb(Bs, cy[i], z)
-            exact = _arb_eval(e, {x: X, y: Y})
+            exact = arb_eval(e, {x: X, y: Y})
             assert _within(Bs, out, i, z, exact), (text, i, z)
     # interval run of the same program encloses the TM's range points too
     iv, _ = run_interval(prog, [Bs.range(TM(cx, np.zeros(B))), Bs.range(TM(cy, np.zeros(B)))])
@@ -168,26 +169,6 @@ def test_compiled_program_encloses_arb(text):
         vals = Bs.eval_poly(out.coef[i], z)
         assert np.all(vals >= iv[0].lo[i] - out.rad[i] - 1e-12) and np.all(vals <= iv[0].hi[i] + out.rad[i] + 1e-12)
     del f
-
-
-def _arb_eval(e, env):
-    if e.is_Symbol:
-        return env[e]
-    if e.is_Rational:
-        return arb(int(e.p)) / int(e.q)
-    if e.is_Add:
-        out = arb(0)
-        for a in e.args:
-            out += _arb_eval(a, env)
-        return out
-    if e.is_Mul:
-        out = arb(1)
-        for a in e.args:
-            out *= _arb_eval(a, env)
-        return out
-    if e.is_Pow:
-        return _arb_eval(e.args[0], env) ** int(e.args[1])
-    return {sympy.sin: arb.sin, sympy.cos: arb.cos, sympy.exp: arb.exp}[e.func](_arb_eval(e.args[0], env))
 
 
 def test_compile_rejects_unsupported_and_shares_subexpressions():
@@ -266,5 +247,5 @@ def test_linear_head_program_encloses_arb():
             X, Y, V = (_poly_arb(Bs, coef[s, i], z) + arb(float(d[i])) for i in range(3))
             env = {x: X, y: Y, u: V}
             for i, e in enumerate(exprs):
-                exact = _arb_eval(e, env)
+                exact = arb_eval(e, env)
                 assert _within(Bs, TM(out[:, i], orad[:, i]), s, z, exact), (i, s)
