@@ -11,14 +11,14 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
 from velm.benchmarks import Transitions, card_from_dict, make, resolve_card
-from velm.errors import ConfigError, ModelError, VelmError
+from velm.errors import VelmError
 from velm.train.config import TrainConfig, apply_overrides, preset as make_preset
 from velm.train.episodes import EpisodeResult, run_episode
 from velm.train.rundir import RunDir

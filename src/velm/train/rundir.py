@@ -16,7 +16,7 @@ import os
 import platform
 import secrets
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any, Mapping
 
 from velm.errors import ConfigError
 
@@ -77,11 +77,7 @@ class RunDir:
                 p.mkdir()  # atomic: fails if another process took the name
             except FileExistsError:
                 continue
-            rd = cls(p)
-            for name, cols in (("metrics.csv", METRICS_COLUMNS), ("epochs.csv", EPOCH_COLUMNS)):
-                _atomic_write(p / name, ",".join(cols) + "\n")
-            (p / "events.jsonl").touch()
-            return rd
+            return cls._initialised(p)
         raise ConfigError(f"could not create a unique run directory under {root}")
 
     @classmethod
@@ -94,6 +90,11 @@ class RunDir:
         except FileExistsError:
             if any(p.iterdir()):
                 raise ConfigError(f"{p} already exists and is not empty; resume it instead") from None
+        return cls._initialised(p)
+
+    @classmethod
+    def _initialised(cls, p: Path) -> "RunDir":
+        """A new run directory with the CSV headers and an empty event log."""
         rd = cls(p)
         for name, cols in (("metrics.csv", METRICS_COLUMNS), ("epochs.csv", EPOCH_COLUMNS)):
             _atomic_write(p / name, ",".join(cols) + "\n")
