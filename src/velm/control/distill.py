@@ -303,12 +303,13 @@ class _Problem:
     def sweep(self, K: np.ndarray, b: np.ndarray):
         """Inductive boxes of the candidates. The coordinates are chosen once, at the first call: the modal
         coordinates of the first candidate's closed loop if its boxes there have a lower loss than in the
-        original coordinates (always the original ones with state clipping or ``coordinates="identity"``)."""
+        original coordinates (always the original ones with ``coordinates="identity"``; with state clipping the
+        transformed boxes must stay inside the clip box, ``velm.control.inductive.clip_excess``)."""
         if self.coords is not None:
             return self._sweep(K, b, self.coords)
         n = self.model.n_state
         ident = identity_coordinates(n)
-        if self.cfg.coordinates == "identity" or self.state_clip is not None:
+        if self.cfg.coordinates == "identity":
             self.coords = ident
             return self._sweep(K, b, ident)
         A = closed_loop_matrix(self.model, K[0], b[0], self.init_box.mean(axis=1), self.low, self.high)
@@ -331,7 +332,7 @@ class _Problem:
         n = self.model.n_state
         ident = identity_coordinates(n)
         best = (self._sweep(K, b, ident), ident)
-        if best[0].loss[0] == 0.0 or self.cfg.coordinates == "identity" or self.state_clip is not None:
+        if best[0].loss[0] == 0.0 or self.cfg.coordinates == "identity":
             return best
         A = closed_loop_matrix(self.model, K[0], b[0], self.init_box.mean(axis=1), self.low, self.high)
         tried: list[np.ndarray] = []
@@ -383,10 +384,12 @@ class _Problem:
         proxy = box_proxy(self.model, K, b, self.init_box, self.low, self.high, self.spec, centres)
         safe = np.flatnonzero(FL == 0.0)
         rest = np.flatnonzero(FL > 0.0)
-        # flowpipe-safe ones by imitation loss; then by the linear box-sweep score (the flowpipe loss of noisy
-        # models is dominated by the wrapping of the accumulated eps and ranks badly)
-        order = list(safe[np.argsort(LS[safe], kind="stable")]) + \
-            list(rest[np.lexsort((LS[rest], FL[rest], proxy[rest]))])
+        # two rankings taken in turn: flowpipe-safe ones by imitation loss (the best start when it verifies),
+        # and all of them by the linear box-sweep score (which predicts the inductive check: a tightly
+        # converging flowpipe can still have boxes that wrap, and the flowpipe loss of noisy models is
+        # dominated by the wrapping of the accumulated eps and ranks badly)
+        order = _interleave(list(safe[np.argsort(LS[safe], kind="stable")]),
+                            list(np.lexsort((LS, FL, proxy))))
         best_loss, best_i = np.inf, int(order[0])
         A_ls = closed_loop_matrix(self.model, K[0], b[0], self.init_box.mean(axis=1), self.low, self.high)
         refs = (modal_coordinates(A_ls),)
@@ -418,6 +421,18 @@ class _Problem:
         log.info("anchored start: none verified (%d checked); starting from %s, safety loss %.4g",
                  stats["checked"], stats["start"], best_loss)
         return cands[best_i].copy(), None, stats
+
+
+def _interleave(first: list, second: list) -> list:
+    """first[0], second[0], first[1], second[1], ... without repeats (the rest of the longer list last)."""
+    out: list = []
+    seen: set = set()
+    for k in range(max(len(first), len(second))):
+        for seq in (first, second):
+            if k < len(seq) and int(seq[k]) not in seen:
+                seen.add(int(seq[k]))
+                out.append(int(seq[k]))
+    return out
 
 
 def _pack(K: np.ndarray, b: np.ndarray) -> np.ndarray:

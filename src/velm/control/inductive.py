@@ -25,7 +25,7 @@ import numpy as np
 from velm.control.coords import Coordinates
 from velm.errors import ReachError
 
-__all__ = ["InductiveSets", "inductive_sweep", "check_inductive", "box_losses", "reach_options"]
+__all__ = ["InductiveSets", "inductive_sweep", "check_inductive", "box_losses", "clip_excess", "reach_options"]
 
 log = logging.getLogger(__name__)
 
@@ -86,9 +86,9 @@ def inductive_sweep(model, K: np.ndarray, b: np.ndarray, low: np.ndarray, high: 
     if init_box.shape != (n, 2):
         raise ReachError(f"initial box must have shape {(n, 2)}, got {init_box.shape}")
     t_start = time.perf_counter()
+    clip = None
     if coords is not None and not coords.identity:
-        if options.get("state_clip") is not None:
-            raise ReachError("state clipping cannot be combined with transformed coordinates")
+        clip = options.pop("state_clip", None)   # replaced by a containment condition, see clip_excess
         model = coords.model(model)
         K = coords.gains(K)
         init_box = coords.to_z(init_box)
@@ -110,10 +110,29 @@ def inductive_sweep(model, K: np.ndarray, b: np.ndarray, low: np.ndarray, high: 
     step_loss = np.full((P, H + 1), np.inf)
     s_boxes = boxes if coords is None else coords.to_s(np.where(ok[:, None, None, None], boxes, 0.0))
     step_loss[ok] = box_losses(spec, s_boxes[ok])
+    if clip is not None:
+        excess = clip_excess(s_boxes, clip)
+        excess[:, 0] = 0.0                  # B_0 is the initial box; only the images must avoid the clip
+        step_loss = np.where(ok[:, None], step_loss + excess, step_loss)
     loss = np.where(ok, step_loss[:, 1:].max(axis=1), np.inf)
     seconds = time.perf_counter() - t_start
     log.debug("inductive sweep of %d controllers over %d steps: %.3fs", P, H, seconds)
     return InductiveSets(boxes, ok, loss, step_loss, calls, seconds)
+
+
+def clip_excess(s_boxes: np.ndarray, clip: Any) -> np.ndarray:
+    """How far boxes (..., n, 2) stick out of the state-clip box (summed over coordinates; 0 when inside).
+
+    Boxes in transformed coordinates are swept with the *unclipped* model. That is sound for the clipped one
+    when every image box lies in the clip box [low, high]: if f(s, a) + e is in B_{i+1} and B_{i+1} is inside
+    [low, high], then clip(f(s, a) + e) = f(s, a) + e. A positive excess therefore counts as a violation.
+    """
+    lo = np.asarray(clip[0], dtype=float)
+    hi = np.asarray(clip[1], dtype=float)
+    with np.errstate(invalid="ignore"):
+        out = np.maximum(s_boxes[..., 1] - hi, 0.0) + np.maximum(lo - s_boxes[..., 0], 0.0)
+    out = np.where(np.isfinite(out), out, np.inf)
+    return out.sum(axis=-1)
 
 
 def _inflate(box: np.ndarray, rel: float = 1e-9) -> np.ndarray:
@@ -134,7 +153,10 @@ def check_inductive(model, controller, boxes: np.ndarray, options: dict | None =
     the gain of step i.
     """
     reach_batch = _reach_batch()
+    options = dict(options or {})
+    clip = None
     if coords is not None and not coords.identity:
+        clip = options.pop("state_clip", None)
         model = coords.model(model)
     boxes = np.asarray(boxes, dtype=float)
     H = controller.horizon
@@ -144,9 +166,11 @@ def check_inductive(model, controller, boxes: np.ndarray, options: dict | None =
         return False, np.arange(H)
     K = controller.K[:, None]  # (H, 1, m, n): element i uses K[i] at its only step
     b = controller.b[:, None]
-    res = reach_batch(model, K, b, controller.low, controller.high, boxes[:H], 1, **dict(options or {}))
+    res = reach_batch(model, K, b, controller.low, controller.high, boxes[:H], 1, **options)
     img = np.asarray(res.boxes, dtype=float)[:, 1]
     status_ok = np.array([s == "ok" for s in res.status], dtype=bool)
     inside = np.all((img[..., 0] >= boxes[1:, :, 0]) & (img[..., 1] <= boxes[1:, :, 1]), axis=-1)
     good = status_ok & inside
+    if clip is not None:   # the unclipped z-model stands for the clipped one only inside the clip box
+        good &= clip_excess(coords.to_s(boxes[1:]), clip) == 0.0
     return bool(np.all(good)), np.flatnonzero(~good)
