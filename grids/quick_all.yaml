@@ -1,8 +1,8 @@
 # All ten benchmarks x {velm, sac} with the quick preset: the grid behind docs/results.md.
-# Add seeds (e.g. [0, 1, 2]) and run it again into the same directory: finished cells are kept.
+# Adding seeds and running it again into the same directory keeps the finished cells.
 name: quick_all
 benchmarks: [pendulum, acc, obstacle, obstacle_mid, road_2d, car_racing, cartpole, cartpole_move, cartpole_swing, lalo]
-seeds: [0]
+seeds: [0, 1, 2]
 methods: [velm, sac]
 preset: quick
 backend: local
