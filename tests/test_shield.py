@@ -96,6 +96,7 @@ def test_batch_agrees_with_single_steps():
         assert a == pytest.approx(acts[k])
     assert single.stats.interventions == many.stats.interventions
     assert single.stats.model_outside == many.stats.model_outside
+    assert single.stats.unproven_fallbacks == many.stats.unproven_fallbacks
     assert many.stats.steps == 300 and 0 < many.stats.intervention_rate < 1
 
 
@@ -129,3 +130,21 @@ def test_verified_controller_round_trip(tmp_path):
     w = VerifiedController.load(tmp_path / "v.json")
     assert np.array_equal(w.boxes, v.boxes) and np.array_equal(w.controller.K, v.controller.K)
     assert w.verified and w.safety_loss == 0.0
+
+
+def test_played_fallback_actions_are_checked_soundly():
+    # inductive boxes (F(B_i, 0) = [-0.6, 0.6] inside B_{i+1}): every fallback is proven
+    sh = Shield(MODEL, verified(), lambda S: np.ones((len(S), 1)))
+    for t, x in enumerate([0.1, 0.9, 0.7, 0.3]):
+        assert sh([x], t)[1]
+    assert sh.batch(np.array([[0.5], [0.9], [0.0]]), 2)[1].all()
+    assert sh.stats.interventions == 7 and sh.stats.unproven_fallbacks == 0
+    # boxes that are NOT inductive for the controller (u = 0.9 pushes F(0.5, .) to [1.05, 1.25]): the played
+    # fallback's image is outside every target box, and the shield says so
+    ctrl = TimeVaryingLinear(np.zeros((H, 1, 1)), np.full((H, 1), 0.9), [-1.0], [1.0])
+    bad = VerifiedController(ctrl, np.array([[[-0.2, 0.2]]] + [[[-1.0, 1.0]]] * H), np.zeros(H + 1), 0.0)
+    sh2 = Shield(MODEL, bad, lambda S: np.ones((len(S), 1)))
+    a, hit = sh2([0.5], 1)
+    assert hit and a[0] == pytest.approx(0.9) and sh2.stats.unproven_fallbacks == 1
+    _, hits = sh2.batch(np.array([[0.5], [-0.5]]), 1)   # a_NN at -0.5: F = [0.65, 0.85], let through
+    assert hits.tolist() == [True, False] and sh2.stats.unproven_fallbacks == 2

@@ -12,13 +12,13 @@ from velm.shield.bench import adversarial_policy, heuristic_policy, learned_mode
 
 ROLLOUTS = 1000
 
-# (benchmark, card overrides, whether the case is in the quick suite). acc: the lead car's N(0, 0.5^2)
-# acceleration gives the learned model eps_v = 0.037 per step against a control authority of 0.04 per step, and
-# no controller distilled from the heuristic policy verifies over 300 worst-case steps; the test uses the same
-# benchmark with 25x less lead-car noise (scale 0.02).
+# (benchmark, card overrides, whether the case is in the quick suite). acc runs with its real lead-car noise
+# N(0, 0.5^2) (eps_v = 0.037 per step against a control authority of 0.04 per step): the LQR anchors of the
+# distillation make it verifiable; the variant with 25x less noise is kept as a second case.
 CASES = [
     ("pendulum", {}, True),
-    ("acc", {"noise": {"w": {"kind": "normal", "scale": 0.02}}}, True),
+    ("acc", {}, True),
+    ("acc_noise0.02", {"noise": {"w": {"kind": "normal", "scale": 0.02}}}, False),
     ("obstacle", {}, True),
     ("cartpole", {}, True),
 ]
@@ -34,7 +34,8 @@ def _clip(card):
                                         for c in CASES])
 def verified_problem(request):
     name, overrides, _ = request.param
-    card = vb.card(name).with_overrides(**overrides) if overrides else vb.card(name)
+    base = name.split("_noise")[0]
+    card = vb.card(base).with_overrides(**overrides) if overrides else vb.card(base)
     model = learned_model(card, seed=0)
     res = approximate_card(card, model, heuristic_policy(card, model))
     if not res.verified:
@@ -72,7 +73,7 @@ def test_shielded_rollouts_stay_safe_and_inside_the_sets(verified_problem, adver
         assert spec.holds(S).all(), f"unsafe state at step {t + 1}"
         assert in_union(v, S, t + 1).all(), f"a state left the verified sets at step {t + 1}"
     st = shield.stats
-    assert st.model_outside == 0
+    assert st.model_outside == 0 and st.unproven_fallbacks == 0
     assert st.steps == ROLLOUTS * card.horizon
     if adversary == "unsafe":
         assert st.interventions > 0  # the adversary is unsafe on its own: the shield must have acted

@@ -153,7 +153,7 @@ def bench_shield(names: Sequence[str] | None = None, episodes: int = 100, seed: 
     from velm.control.distill import approximate_card
     from velm.shield.shield import Shield
     rows = []
-    for name in names or ("pendulum", "acc", "obstacle", "cartpole", "lalo"):
+    for name in names or vb.names():
         if name in VARIANTS:
             base, overrides = VARIANTS[name]
             card = vb.card(base).with_overrides(**overrides)
@@ -181,11 +181,13 @@ def bench_shield(names: Sequence[str] | None = None, episodes: int = 100, seed: 
                        random_unsafe_steps=ep_r["unsafe_steps"], random_model_outside=rnd.stats.model_outside)
             row.update(imitation=res.imitation_loss, intervention_rate=st.intervention_rate,
                        unsafe_steps=ep["unsafe_steps"], model_outside=st.model_outside,
+                       unproven_fallbacks=st.unproven_fallbacks + rnd.stats.unproven_fallbacks,
                        shield_us=1e6 * st.mean_step_seconds, shield_cpu_us=1e6 * st.mean_step_cpu_seconds,
                        mean_return=ep["mean_return"])
         else:
             row.update(random_intervention_rate=np.nan, random_unsafe_steps=-1, random_model_outside=-1)
             row.update(imitation=np.nan, intervention_rate=np.nan, unsafe_steps=-1, model_outside=-1,
+                       unproven_fallbacks=-1,
                        shield_us=np.nan, shield_cpu_us=np.nan, mean_return=np.nan, reason=res.reason)
         log.info("%s", row)
         rows.append(row)
@@ -197,7 +199,9 @@ COLUMNS = [("benchmark", "benchmark", "{}"), ("verified", "verified", "{}"),
            ("target_s", "target s (1/20 paper)", "{:.2f}"), ("reach_calls", "reach calls", "{}"),
            ("iterations", "iterations", "{}"), ("imitation", "imitation loss", "{:.3g}"),
            ("intervention_rate", "intervention rate", "{:.3f}"), ("unsafe_steps", "unsafe steps", "{}"),
-           ("model_outside", "outside-model events", "{}"), ("shield_us", "shield µs/step (wall)", "{:.0f}"),
+           ("model_outside", "outside-model events", "{}"),
+           ("unproven_fallbacks", "unproven fallbacks (both π_NN)", "{}"),
+           ("shield_us", "shield µs/step (wall)", "{:.0f}"),
            ("shield_cpu_us", "shield µs/step (CPU)", "{:.0f}"),
            ("random_intervention_rate", "random π_NN: intervention rate", "{:.3f}"),
            ("random_unsafe_steps", "random π_NN: unsafe steps", "{}"),

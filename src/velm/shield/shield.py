@@ -14,6 +14,12 @@ a_NN test above still applies first (if F(s, a_NN) lies in a verified box, a_NN 
 region according to the model). Otherwise the shield plays pi_theta(s, i) for the box B_i (i <= min(t, H-1))
 nearest to s in the width-normalised infinity distance (ties: the largest i), and counts a model-outside
 event. No guarantee is claimed after such an event.
+
+Rounding of the fallback action: the boxes are inductive for the exact action clip(K_z (T s) + b); the shield
+computes it in doubles. Every fallback played from inside a box is therefore put through the same sound test
+as a_NN (the enclosure of T F(s, a) must lie in a target box B_j, j <= t+1); one that fails is still played
+(it is within rounding of the verified action and nothing better is known) and counted in
+``stats.unproven_fallbacks``, so a user sees whether any played action was not proven.
 """
 
 from __future__ import annotations
@@ -40,6 +46,7 @@ class ShieldStats:
     steps: int = 0
     interventions: int = 0
     model_outside: int = 0
+    unproven_fallbacks: int = 0  # fallback actions whose sound image missed the verified boxes (rounding)
     seconds: float = 0.0       # wall time inside the shield (pi_NN included when the shield calls it)
     cpu_seconds: float = 0.0   # process CPU time of the same (robust to a loaded machine)
 
@@ -57,6 +64,7 @@ class ShieldStats:
 
     def as_dict(self) -> dict:
         return {"steps": self.steps, "interventions": self.interventions, "model_outside": self.model_outside,
+                "unproven_fallbacks": self.unproven_fallbacks,
                 "intervention_rate": self.intervention_rate, "mean_step_us": 1e6 * self.mean_step_seconds,
                 "mean_step_cpu_us": 1e6 * self.mean_step_cpu_seconds}
 
@@ -112,19 +120,23 @@ class Shield:
         start = (time.perf_counter(), time.process_time())
         return self._filter(np.asarray(state, dtype=float), int(t), np.asarray(proposed, dtype=float), start)
 
-    def _filter(self, s: np.ndarray, t: int, a_nn: np.ndarray, start: tuple) -> tuple[np.ndarray, bool]:
-        a_nn = np.minimum(np.maximum(a_nn, self.low), self.high)
+    def _lands_in_a_box(self, s: np.ndarray, a: np.ndarray, j: int) -> bool:
+        """Whether the sound enclosure of T F(s, a) lies in a verified target box B_0..B_{j-1}."""
         if self._ident:
-            lo, hi = self.enclosure(s, a_nn)
+            lo, hi = self.enclosure(s, a)
         else:
-            flo, fhi = self.enclosure.bounds(s, a_nn)
+            flo, fhi = self.enclosure.bounds(s, a)
             lo, hi = interval_matvec_point(self._Tl, flo, fhi)
             lo, hi = np.array(lo), np.array(hi)
-        j = min(t + 1, self.H) + 1
         fits = ((lo >= self.box_lo[:j]) & (hi <= self.box_hi[:j])).all(axis=1) & self.target_ok[:j]
+        return bool(fits.any())
+
+    def _filter(self, s: np.ndarray, t: int, a_nn: np.ndarray, start: tuple) -> tuple[np.ndarray, bool]:
+        a_nn = np.minimum(np.maximum(a_nn, self.low), self.high)
+        j = min(t + 1, self.H) + 1
         st = self.stats
         st.steps += 1
-        if fits.any():
+        if self._lands_in_a_box(s, a_nn, j):
             st.seconds += time.perf_counter() - start[0]
             st.cpu_seconds += time.process_time() - start[1]
             return a_nn, False
@@ -144,6 +156,9 @@ class Shield:
             st.model_outside += 1
             i = self._nearest(z[None], np.array([i_max]))[0]
         action = np.minimum(np.maximum(self._Kz[i] @ z + self._bz[i], self.low), self.high)
+        if idx.size and not self._lands_in_a_box(s, action, j):
+            # the boxes are inductive for the exact action K T s + b; the double one differs by rounding
+            st.unproven_fallbacks += 1
         st.interventions += 1
         st.seconds += time.perf_counter() - start[0]
         st.cpu_seconds += time.process_time() - start[1]
@@ -200,7 +215,17 @@ class Shield:
             i_fb[outside] = self._nearest(Z[outside], i_max[outside])
         fallback = self.controller_z(Z, i_fb)
         actions = np.where(need[:, None], fallback, A)
+        check = np.flatnonzero(need & has)
+        unproven = 0
+        if check.size:   # the played fallback action itself must land in a target box (rounding, see _filter)
+            flo, fhi = self.enclosure.batch(S[check], fallback[check])
+            if not self._ident:
+                flo, fhi = interval_matvec(self._T, self._Tr, flo, fhi)
+            ok = (np.all(flo[:, None] >= self.box_lo[None, :J], axis=-1)
+                  & np.all(fhi[:, None] <= self.box_hi[None, :J], axis=-1) & allowed[check]).any(axis=1)
+            unproven = int((~ok).sum())
         st = self.stats
+        st.unproven_fallbacks += unproven
         st.steps += B
         st.interventions += int(need.sum())
         st.model_outside += int(outside.sum())
