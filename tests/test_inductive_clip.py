@@ -1,4 +1,4 @@
-"""Shield boxes in modal coordinates for cards with state clipping.
+"""Inductive sweeps: shield boxes in modal coordinates for cards with state clipping, and the early stop.
 
 The z-boxes are swept with the unclipped model; that stands for the clipped model only while every image box
 lies inside the clip box (then clipping is the identity on every reachable state). These tests check that the
@@ -112,3 +112,23 @@ def test_obstacle_modal_boxes_contain_clipped_rollouts():
     for t in range(card.horizon + 1):
         assert np.all(Z[t] >= res.boxes[t, :, 0] - tol[t]) and np.all(Z[t] <= res.boxes[t, :, 1] + tol[t]), t
     assert np.all(card.spec_obj().holds(states.reshape(-1, model.n_state)))
+
+
+def test_early_stop_gives_the_same_verdict_as_the_full_sweep(double_integrator):
+    model, K, b, init, low, high, coords = double_integrator
+    spec = parse("x <= 0.3", ["x", "v"])    # violated after a few steps by some gains, not by others
+    gains = np.stack([K, 0.2 * K, 3.0 * K, np.zeros_like(K)])
+    bs = np.zeros((4,) + b.shape)
+    bs[3] = 0.5                             # a constant push: leaves x <= 0.12 soon
+    verdicts = []
+    for c in (None, coords):
+        full = inductive_sweep(model, gains, bs, low, high, init, spec, reach_options(), c)
+        verdicts.append(full.loss == 0)
+        fast = inductive_sweep(model, gains, bs, low, high, init, spec, reach_options(), c, stop_at_violation=True)
+        assert ((full.loss == 0) == (fast.loss == 0)).all()
+        assert np.all(fast.ok == (full.loss == 0))
+        verified = np.flatnonzero(full.loss == 0)
+        np.testing.assert_array_equal(fast.boxes[verified], full.boxes[verified])
+        assert fast.reach_calls <= full.reach_calls
+    both = np.concatenate(verdicts)
+    assert both.any() and not both.all()

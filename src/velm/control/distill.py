@@ -32,7 +32,7 @@ import numpy as np
 
 from velm.control.anchors import blend, box_proxy, lqr_anchors
 from velm.control.coords import Coordinates, closed_loop_matrix, identity_coordinates, modal_coordinates
-from velm.control.inductive import box_losses, check_inductive, inductive_sweep, reach_options
+from velm.control.inductive import InductiveSets, box_losses, check_inductive, inductive_sweep, reach_options
 from velm.control.linear import TimeVaryingLinear
 from velm.control.policy import as_batch_policy, rollout
 from velm.errors import ConfigError
@@ -294,9 +294,9 @@ class _Problem:
         return reach_batch(self.model, K, b, self.low, self.high, self.init_box, self.H, spec=self.spec,
                            **self.reach_kw)
 
-    def _sweep(self, K: np.ndarray, b: np.ndarray, coords: Coordinates):
+    def _sweep(self, K: np.ndarray, b: np.ndarray, coords: Coordinates, stop_at_violation: bool = False):
         res = inductive_sweep(self.model, K, b, self.low, self.high, self.init_box, self.spec, self.reach_kw,
-                              coords)
+                              coords, stop_at_violation)
         self.reach_calls += res.reach_calls
         return res
 
@@ -324,14 +324,17 @@ class _Problem:
         return res
 
 
-    def sweep_own(self, K: np.ndarray, b: np.ndarray, refs: tuple = ()):
+    def sweep_own(self, K: np.ndarray, b: np.ndarray, refs: tuple = (), identity_sets=None):
         """Inductive boxes of ONE candidate (K (1,H,m,n)) in its best coordinates -> (sets, coords): the
         original ones, the modal coordinates of its own closed loop, then those in ``refs`` (other
         controllers' modal coordinates: a near-repeated real eigenvalue makes the own basis ill conditioned),
-        stopping at the first that verifies."""
+        stopping at the first that verifies. A failing sweep stops at its first unsafe box (its loss is the
+        loss of that box). ``identity_sets``: the candidate's sweep in the original coordinates, if done."""
         n = self.model.n_state
         ident = identity_coordinates(n)
-        best = (self._sweep(K, b, ident), ident)
+        if identity_sets is None:
+            identity_sets = self._sweep(K, b, ident, stop_at_violation=True)
+        best = (identity_sets, ident)
         if best[0].loss[0] == 0.0 or self.cfg.coordinates == "identity":
             return best
         A = closed_loop_matrix(self.model, K[0], b[0], self.init_box.mean(axis=1), self.low, self.high)
@@ -340,7 +343,7 @@ class _Problem:
             if coords.identity or any(np.array_equal(coords.T, T) for T in tried):
                 continue
             tried.append(coords.T)
-            sets = self._sweep(K, b, coords)
+            sets = self._sweep(K, b, coords, stop_at_violation=True)
             if sets.loss[0] < best[0].loss[0]:
                 best = (sets, coords)
             if best[0].loss[0] == 0.0:
@@ -394,12 +397,14 @@ class _Problem:
         A_ls = closed_loop_matrix(self.model, K[0], b[0], self.init_box.mean(axis=1), self.low, self.high)
         refs = (modal_coordinates(A_ls),)
         budget = cfg.anchor_checks + stats["checked"]
-        for i in order:
-            if i == 0 and stats["checked"]:
-                continue               # theta_LS was checked above
+        to_check = [i for i in order if not (i == 0 and stats["checked"])][:cfg.anchor_checks]
+        # the sweeps in the original coordinates of all candidates to check: ONE batched sweep
+        pre = self._sweep(K[to_check], b[to_check], identity_coordinates(n), stop_at_violation=True) \
+            if to_check else None
+        for k, i in enumerate(to_check):
             if stats["checked"] >= budget or time.perf_counter() - t_start > cfg.max_seconds:
                 break
-            sets, coords = self.sweep_own(K[i:i + 1], b[i:i + 1], refs)
+            sets, coords = self.sweep_own(K[i:i + 1], b[i:i + 1], refs, identity_sets=_take(pre, k))
             stats["checked"] += 1
             loss = float(sets.loss[0])
             log.debug("anchor check %d: candidate %s, flowpipe loss %.3g, proxy %.3g, box loss %.3g, %.1f s",
@@ -421,6 +426,12 @@ class _Problem:
         log.info("anchored start: none verified (%d checked); starting from %s, safety loss %.4g",
                  stats["checked"], stats["start"], best_loss)
         return cands[best_i].copy(), None, stats
+
+
+def _take(sets: InductiveSets, k: int) -> InductiveSets:
+    """Candidate k of a batched sweep as a sweep of one candidate."""
+    return InductiveSets(sets.boxes[k:k + 1], sets.ok[k:k + 1], sets.loss[k:k + 1], sets.step_loss[k:k + 1], 0,
+                         0.0)
 
 
 def _interleave(first: list, second: list) -> list:

@@ -69,13 +69,14 @@ def _reach_batch():
 
 def inductive_sweep(model, K: np.ndarray, b: np.ndarray, low: np.ndarray, high: np.ndarray,
                     init_box: np.ndarray, spec, options: dict | None = None,
-                    coords: Coordinates | None = None) -> InductiveSets:
+                    coords: Coordinates | None = None, stop_at_violation: bool = False) -> InductiveSets:
     """Forward sweep of one-step images for P controllers: K (P, H, m, n), b (P, H, m) acting on s.
 
     With ``coords`` (z = T s) the boxes live in z: ``boxes`` are z-boxes, the model is the z-model and the gains
     are K T^-1; the formula is checked on the s-space enclosures of the z-boxes. The loss of controller p is
     max over steps 1..H of the sound box loss (inf if a one-step image could not be computed: divergence or a
-    possibly vanishing denominator).
+    possibly vanishing denominator). With ``stop_at_violation`` a controller's sweep ends at the first box with
+    a positive loss, whose loss is then reported (a cheaper yes/no check; ``ok`` is False for it).
     """
     reach_batch = _reach_batch()
     options = dict(options or {})
@@ -87,7 +88,8 @@ def inductive_sweep(model, K: np.ndarray, b: np.ndarray, low: np.ndarray, high: 
         raise ReachError(f"initial box must have shape {(n, 2)}, got {init_box.shape}")
     t_start = time.perf_counter()
     clip = None
-    if coords is not None and not coords.identity:
+    transformed = coords is not None and not coords.identity
+    if transformed:
         clip = options.pop("state_clip", None)   # replaced by a containment condition, see clip_excess
         model = coords.model(model)
         K = coords.gains(K)
@@ -95,26 +97,38 @@ def inductive_sweep(model, K: np.ndarray, b: np.ndarray, low: np.ndarray, high: 
     boxes = np.full((P, H + 1, n, 2), np.nan)
     boxes[:, 0] = init_box
     ok = np.ones(P, dtype=bool)
+    stopped_loss = np.full(P, np.nan)      # loss at the first violating box (stop_at_violation)
     calls = 0
     for i in range(H):
-        start = np.where(ok[:, None, None], boxes[:, i], init_box[None])
-        res = reach_batch(model, K[:, i:i + 1], b[:, i:i + 1], low, high, start, 1, **options)
+        idx = np.flatnonzero(ok)               # only the sweeps still running are computed
+        if idx.size == 0:
+            break
+        res = reach_batch(model, K[idx, i:i + 1], b[idx, i:i + 1], low, high, boxes[idx, i], 1, **options)
         calls += 1
         nxt = _inflate(np.asarray(res.boxes, dtype=float)[:, 1])
-        status_ok = np.array([s == "ok" for s in res.status], dtype=bool)
-        finite = np.all(np.isfinite(nxt), axis=(-2, -1))
-        ok &= status_ok & finite
-        boxes[:, i + 1] = np.where(ok[:, None, None], nxt, np.nan)
-        if not ok.any():
-            break                  # every sweep diverged: the remaining steps cannot change the result
+        good = np.array([s == "ok" for s in res.status], dtype=bool) & np.all(np.isfinite(nxt), axis=(-2, -1))
+        ok[idx[~good]] = False
+        idx, nxt = idx[good], nxt[good]
+        boxes[idx, i + 1] = nxt
+        if stop_at_violation and idx.size:
+            sb = coords.to_s(nxt) if transformed else nxt
+            lv = box_losses(spec, sb)
+            if clip is not None:
+                lv = lv + clip_excess(sb, clip)
+            bad = lv > 0.0
+            stopped_loss[idx[bad]] = lv[bad]
+            ok[idx[bad]] = False
     step_loss = np.full((P, H + 1), np.inf)
-    s_boxes = boxes if coords is None else coords.to_s(np.where(ok[:, None, None, None], boxes, 0.0))
-    step_loss[ok] = box_losses(spec, s_boxes[ok])
-    if clip is not None:
-        excess = clip_excess(s_boxes, clip)
-        excess[:, 0] = 0.0                  # B_0 is the initial box; only the images must avoid the clip
-        step_loss = np.where(ok[:, None], step_loss + excess, step_loss)
+    if ok.any():
+        s_boxes = coords.to_s(boxes[ok]) if transformed else boxes[ok]
+        sl = box_losses(spec, s_boxes)
+        if clip is not None:
+            excess = clip_excess(s_boxes, clip)
+            excess[:, 0] = 0.0                  # B_0 is the initial box; only the images must avoid the clip
+            sl = sl + excess
+        step_loss[ok] = sl
     loss = np.where(ok, step_loss[:, 1:].max(axis=1), np.inf)
+    loss = np.where(np.isnan(stopped_loss), loss, stopped_loss)
     seconds = time.perf_counter() - t_start
     log.debug("inductive sweep of %d controllers over %d steps: %.3fs", P, H, seconds)
     return InductiveSets(boxes, ok, loss, step_loss, calls, seconds)

@@ -67,6 +67,7 @@ class SymbolicModel:
             raise ModelError(f"eps must be finite and non-negative per state, got {eps}")
         self.eps = eps
         self._fn = None
+        self._symbols = tuple(symbol(n) for n in names)
 
     # ------------------------------------------------------------------ evaluation
     @property
@@ -80,7 +81,7 @@ class SymbolicModel:
     @property
     def symbols(self) -> tuple[sympy.Symbol, ...]:
         """State symbols then action symbols, in order."""
-        return tuple(symbol(n) for n in (*self.state_names, *self.action_names))
+        return self._symbols
 
     def _compiled(self):
         if self._fn is None:
