@@ -257,7 +257,7 @@ def bench_reach(
 
 @bench_app.command("shield")
 def bench_shield_cmd(
-    benchmarks: list[str] = typer.Argument(None, help="Benchmark names (default: the benchmarked set)."),
+    benchmarks: list[str] = typer.Argument(None, help="Benchmark names (default: all ten)."),
     episodes: int = typer.Option(100, help="Shielded real episodes per benchmark."),
     seed: int = typer.Option(0),
 ) -> None:
