@@ -199,3 +199,12 @@ def test_sb3_policy_adapter():
         A = as_batch_policy(obj, 1)(S)
         expect, _ = agent.predict(S.astype(np.float32), deterministic=True)
         assert A.shape == (5, 1) and np.allclose(A, expect) and np.all(np.abs(A) <= 1)
+
+
+def test_verified_least_squares_start_is_returned_without_search(pendulum_verified):
+    card, model, v = pendulum_verified
+    assert v.start["start"] == "least squares" and v.iterations == 0 and len(v.history) == 1
+    refined = approximate_card(card, model, heuristic_policy(card, model), refine_verified_ls=True)
+    assert refined.verified and refined.iterations >= 1
+    # the search keeps the best verified L_S, so it can only match or improve on the start
+    assert refined.imitation_loss <= v.imitation_loss

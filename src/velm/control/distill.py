@@ -15,7 +15,9 @@ rollouts of pi_NN in the model, then minimises the Lagrangian L = L_S + lambda *
 
 It stops when a controller has been verified on its inductive boxes and L_S has converged (the best verified
 L_S did not improve by more than ``rtol * L_S + atol`` for ``patience`` iterations), or at the caps on
-iterations and seconds; it returns the verified candidate with the lowest L_S. The result is a
+iterations and seconds; it returns the verified candidate with the lowest L_S. When theta_LS itself verifies
+(it is checked first) it is returned at once: it minimises the imitation error already and L_D is 0
+(``refine_verified_ls=True`` runs the search anyway). The result is a
 :class:`VerifiedController` or a :class:`SynthesisFailure` (a different type, ``verified`` is False).
 """
 
@@ -77,6 +79,7 @@ class DistillConfig:
     anchor_damping: tuple = (1.0, 10.0)               # Q weight of the actuated states (velocities)
     blend_ws: tuple = (0.25, 0.5, 0.75, 1.0)          # theta_w = (1 - w) theta_LS + w theta_anchor
     anchor_checks: int = 8                            # candidates checked on inductive boxes (early exit)
+    refine_verified_ls: bool = False                  # run the search even when theta_LS itself verifies
 
     def __post_init__(self) -> None:
         if self.directions < 1 or not (1 <= self.top_b <= self.directions):
@@ -495,8 +498,17 @@ def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any,
     N, top_b = cfg.directions, cfg.top_b
     iterations = 0
     stop_reason = ""
+    search_iters = cfg.max_iters + 1
+    if best is not None and start_stats.get("start") == "least squares" and not cfg.refine_verified_ls:
+        # theta_LS verified: L_D = 0 and theta_LS minimises the imitation error already; a random-search step
+        # from it made L_S worse in every benchmark and training epoch measured (docs/shield.md)
+        search_iters = 0
+        stop_reason = "least-squares start verified"
+        last_safety = 0.0
+        history.append({"iter": 0, "imitation": best["imitation"], "safety": 0.0, "lambda": lam, "mode": mode,
+                        "seconds": time.perf_counter() - t_start})
 
-    for it in range(cfg.max_iters + 1):
+    for it in range(search_iters):
         iterations = it
         deltas = prob.rng.standard_normal((N, theta.size))
         thetas = np.concatenate([theta[None], theta + cfg.nu * deltas, theta - cfg.nu * deltas])
