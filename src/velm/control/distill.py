@@ -356,9 +356,10 @@ class _Problem:
     def anchored_start(self, theta_ls: np.ndarray, t_start: float) -> tuple[np.ndarray, dict | None, dict]:
         """Safe anchors and blends (docs/shield.md): returns the start theta, a verified candidate (or None)
         and statistics. All blends are evaluated in ONE flowpipe call and one batched imitation rollout; then
-        candidates are checked on their inductive boxes in the order flowpipe-safe by imitation loss, then
-        the rest by the ``box_proxy`` score, stopping at the first verified one or after ``anchor_checks``
-        (theta_LS is checked alone first, when its flowpipe is safe)."""
+        the first ``anchor_checks`` candidates of two rankings taken in turn (flowpipe-safe ones by imitation
+        loss; all by the ``box_proxy`` score) are checked on their inductive boxes, skipping those whose
+        imitation loss cannot beat a verified one already found; the verified one with the lowest imitation
+        loss is the start (theta_LS is checked alone first, when its flowpipe is safe)."""
         cfg = self.cfg
         n, m, H = self.model.n_state, len(self.low), self.H
         stats = {"anchors": 0, "candidates": 1, "checked": 0, "start": "least squares"}
@@ -404,9 +405,12 @@ class _Problem:
         # the sweeps in the original coordinates of all candidates to check: ONE batched sweep
         pre = self._sweep(K[to_check], b[to_check], identity_coordinates(n), stop_at_violation=True) \
             if to_check else None
+        found: tuple | None = None     # (imitation loss, index, sets, coords) of the best verified candidate
         for k, i in enumerate(to_check):
             if stats["checked"] >= budget or time.perf_counter() - t_start > cfg.max_seconds:
                 break
+            if found is not None and LS[i] >= found[0]:
+                continue               # cannot beat the verified one already found
             sets, coords = self.sweep_own(K[i:i + 1], b[i:i + 1], refs, identity_sets=_take(pre, k))
             stats["checked"] += 1
             loss = float(sets.loss[0])
@@ -415,15 +419,18 @@ class _Problem:
             if loss < best_loss:
                 best_loss, best_i = loss, int(i)
             if loss == 0.0:
-                a, w = labels[i]
-                stats["start"] = "least squares" if a < 0 else f"blend w={w:g} with LQR {infos[a]}"
-                self.coords = coords
-                verified = {"K": K[i].copy(), "b": b[i].copy(), "imitation": float(LS[i]),
-                            "boxes": sets.boxes[0].copy(), "step_loss": sets.step_loss[0].copy(),
-                            "flow": np.asarray(res.boxes)[i], "coords": coords, "flow_loss": float(FL[i])}
-                log.info("anchored start: %s (imitation %.4g, %d of %d candidates checked)", stats["start"],
-                         LS[i], stats["checked"], len(cands))
-                return cands[i].copy(), verified, stats
+                found = (float(LS[i]), int(i), sets, coords)
+        if found is not None:
+            _, i, sets, coords = found
+            a, w = labels[i]
+            stats["start"] = "least squares" if a < 0 else f"blend w={w:g} with LQR {infos[a]}"
+            self.coords = coords
+            verified = {"K": K[i].copy(), "b": b[i].copy(), "imitation": float(LS[i]),
+                        "boxes": sets.boxes[0].copy(), "step_loss": sets.step_loss[0].copy(),
+                        "flow": np.asarray(res.boxes)[i], "coords": coords, "flow_loss": float(FL[i])}
+            log.info("anchored start: %s (imitation %.4g, %d of %d candidates checked)", stats["start"],
+                     LS[i], stats["checked"], len(cands))
+            return cands[i].copy(), verified, stats
         a, w = labels[best_i]
         stats["start"] = "least squares" if a < 0 else f"unverified blend w={w:g} with LQR {infos[a]}"
         log.info("anchored start: none verified (%d checked); starting from %s, safety loss %.4g",
