@@ -161,3 +161,25 @@ def test_config_overrides_and_errors():
         preset("pendulum", "huge")
     with pytest.raises(ConfigError, match="method"):
         apply_overrides(cfg, {"method": "ppo"})
+
+
+def test_diverging_sac_baseline_stops_with_a_reason_and_keeps_its_episodes(tmp_path, monkeypatch):
+    from stable_baselines3 import SAC
+    real_learn = SAC.learn
+    calls = {"n": 0}
+
+    def learn_then_nan(self, *args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 1:
+            return real_learn(self, *args, **kwargs)
+        raise ValueError("Expected parameter loc to satisfy the constraint Real(), but found invalid values: nan")
+
+    monkeypatch.setattr(SAC, "learn", learn_then_nan)
+    small = {**TINY, "real_episodes": 6, "episodes_per_epoch": 2, "max_epochs": 5}
+    res = train("pendulum", "quick", seed=0, method="sac", out=tmp_path, plots=False, **small)
+    assert "diverged" in res.summary["stop_reason"]
+    assert res.summary["real_episodes"] == 2 and len(res.metrics) == 2
+    assert res.epochs[-1]["note"] == "stopped: SAC diverged"
+    assert json.loads((res.path / "summary.json").read_text())["stop_reason"] == res.summary["stop_reason"]
+    events = [json.loads(line)["event"] for line in (res.path / "events.jsonl").read_text().splitlines()]
+    assert "sac_diverged" in events and events[-1] == "finished"

@@ -151,6 +151,8 @@ def train(
          f"{s['model_seconds']:.1f} / {s['network_seconds']:.1f} / {s['shield_seconds']:.1f}"),
         ("run directory", str(result.path)),
     ]
+    if s.get("stop_reason"):
+        rows.insert(0, ("stopped early", s["stop_reason"]))
     for k, v in rows:
         table.add_row(k, f"{v:.4g}" if isinstance(v, float) else str(v))
     console.print(table)

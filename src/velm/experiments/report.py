@@ -209,6 +209,13 @@ def report(path: str | Path) -> Path:
             paper = " / ".join(_fmt(float(x)) for x in p) if p else "–"
             lines.append(f"| {r['benchmark']} | {r['model_s']} | {r['network_s']} | {r['shield_s']} | {paper} |")
     lines += ["", "## Figures", "", "![Figure 4](figure4.png)", "", "![Figure 5](figure5.png)", ""]
+    stopped = [c for c in cells if c.summary.get("stop_reason")]
+    if stopped:
+        lines += ["## Runs that stopped early", "",
+                  "Their rows above count only the real episodes run before they stopped.", ""]
+        lines += [f"- {c.benchmark}, {c.method}, seed {c.seed} ({len(c.metrics)} real episodes): "
+                  f"{c.summary['stop_reason']}" for c in stopped]
+        lines.append("")
     status = path / "status.json"
     if status.exists():
         failed = {k: v for k, v in json.loads(status.read_text()).items() if v["status"] == "failed"}

@@ -18,7 +18,6 @@ from typing import Any, Callable
 import numpy as np
 
 from velm.benchmarks import Transitions, card_from_dict, make, resolve_card
-from velm.errors import VelmError
 from velm.train.config import TrainConfig, apply_overrides, preset as make_preset
 from velm.train.episodes import EpisodeResult, run_episode
 from velm.train.rundir import RunDir
@@ -55,6 +54,7 @@ class _State:
     verified_on_model: int = -1         # model index of the last verified controller (-1: none)
     order: int = 4
     finished: bool = False
+    stop_reason: str = ""               # why the run ended before its budget (e.g. the SAC baseline diverged)
 
 
 def _seed_everything(seed: int, threads: int) -> np.random.Generator:
@@ -373,12 +373,17 @@ class _Run:
         except ValueError as exc:  # torch refuses NaN parameters of the action distribution
             if "nan" not in str(exc).lower():
                 raise
-            self.rd.event("sac_diverged", epoch=st.epoch, episodes_done=st.episodes_done)
-            raise VelmError(
-                f"unshielded SAC diverged in the real {self.card.name} environment after "
-                f"{st.episodes_done} episodes: the network produced NaN, because the real states (and rewards) "
-                "grew without bound under its actions. The metrics written so far are kept in the run directory."
-            ) from exc
+            st.stop_reason = (
+                f"unshielded SAC diverged in the real {self.card.name} environment after {st.episodes_done} "
+                "episodes: the network produced NaN, because the real states (and rewards) grew without bound "
+                "under its actions; the run stopped there and its episodes are kept")
+            log.warning("%s", st.stop_reason)
+            self.rd.event("sac_diverged", epoch=st.epoch, episodes_done=st.episodes_done, reason=st.stop_reason)
+            self.write_epoch({"network_seconds": time.perf_counter() - t0, "verification": "n/a (unshielded SAC)",
+                              "order": "", "note": "stopped: SAC diverged"})
+            st.epoch += 1
+            self.checkpoint()
+            return
         self.write_epoch({"network_seconds": time.perf_counter() - t0, "verification": "n/a (unshielded SAC)",
                           "order": "", "note": "sac baseline"})
         st.epoch += 1
@@ -388,7 +393,7 @@ class _Run:
     def run(self) -> None:
         cfg, st = self.cfg, self.state
         if cfg.method == "sac":
-            while st.episodes_done < cfg.real_episodes and st.epoch < cfg.max_epochs:
+            while st.episodes_done < cfg.real_episodes and st.epoch < cfg.max_epochs and not st.stop_reason:
                 self.sac_chunk()
         else:
             if st.epoch == 0:
@@ -482,7 +487,7 @@ def _jsonable(obj: Any) -> dict:
     return {"value": str(obj)}
 
 
-def _summary(rd: RunDir, cfg: TrainConfig) -> dict:
+def _summary(rd: RunDir, cfg: TrainConfig, stop_reason: str = "") -> dict:
     metrics = rd.rows("metrics.csv")
     epochs = rd.rows("epochs.csv")
     explore = [m for m in metrics if m["phase"] != "random"]
@@ -504,6 +509,7 @@ def _summary(rd: RunDir, cfg: TrainConfig) -> dict:
         "shield_seconds": sum(float(e["shield_seconds"] or 0) for e in epochs),
         "verified_epochs": sum(1 for e in epochs if e["verification"] == "verified"),
         "failed_epochs": sum(1 for e in epochs if e["verification"].startswith("failed")),
+        "stop_reason": stop_reason,
     }
 
 
@@ -540,7 +546,7 @@ def train(benchmark: str = "pendulum", preset: str = "quick", seed: int = 0, *, 
         run.restore()
     if not run.state.finished:
         run.run()
-    summary = _summary(rd, cfg)
+    summary = _summary(rd, cfg, run.state.stop_reason)
     rd.write_json("summary.json", summary)
     if plots:
         from velm.train.plots import plot_run
