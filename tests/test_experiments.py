@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -80,6 +81,8 @@ def test_killed_grid_resumes_without_rerunning_finished_cells(tmp_path):
                        for d in cells.glob("*") if (d / "summary.json").exists()}
     assert finished_before, "no cell finished before the kill"
     assert len(finished_before) < 6, "the whole grid finished before the kill: make it longer"
+    status_path = out / "killed" / "status.json"
+    records_before = json.loads(status_path.read_text()) if status_path.exists() else {}
     result = run(path, out, workers=2)
     assert not result.failed
     status = {o.id: o.status for o in result.outcomes}
@@ -87,6 +90,16 @@ def test_killed_grid_resumes_without_rerunning_finished_cells(tmp_path):
         assert status[name].startswith("skipped")
         assert (cells / name / "summary.json").stat().st_mtime_ns == mtime
     assert all(s in ("finished", "skipped (already finished)") for s in status.values()) and len(status) == 6
+    records_after = json.loads(status_path.read_text())
+    assert set(records_after) == set(status)
+    for name, rec in records_before.items():   # the earlier records of finished cells survive the resume
+        if rec["status"] == "finished":
+            assert records_after[name] == rec
+    again = run(path, out, workers=2)                # nothing left to run: every record is kept as it was
+    assert all(o.status.startswith("skipped") for o in again.outcomes)
+    assert json.loads(status_path.read_text()) == records_after
+    assert all(r["status"] == "finished" and r["seconds"] > 0 for r in records_after.values()
+               if r["id"] not in finished_before)
 
 
 def test_ray_backend_runs_the_micro_grid(tmp_path):

@@ -78,9 +78,22 @@ def _run_cell(cell_dict: dict, cell_dir: str) -> dict:
                 "error": f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=6)}"}
 
 
-def _write_status(path: Path, outcomes: dict[str, CellOutcome]) -> None:
+def _read_status(path: Path) -> dict[str, dict]:
+    try:
+        return json.loads((path / "status.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return {}
+
+
+def _write_status(path: Path, outcomes: dict[str, CellOutcome], earlier: dict[str, dict]) -> None:
+    """status.json: one record per cell; a cell skipped because it finished earlier keeps its earlier record
+    (its attempts and seconds), so resuming a grid never loses them."""
+    records = {}
+    for k, v in outcomes.items():
+        old = earlier.get(k)
+        records[k] = old if v.status.startswith("skipped") and old and old.get("status") == "finished" else asdict(v)
     tmp = path / ".status.json.tmp"
-    tmp.write_text(json.dumps({k: asdict(v) for k, v in outcomes.items()}, indent=2))
+    tmp.write_text(json.dumps(records, indent=2))
     os.replace(tmp, path / "status.json")
 
 
@@ -173,6 +186,7 @@ def run(grid: Grid | str | Path | dict, out: str | Path = "experiments", *, back
     notify = progress or (lambda e: None)
     t0 = time.perf_counter()
     outcomes: dict[str, CellOutcome] = {}
+    earlier = _read_status(root)
     jobs = []
     for cell in grid.cells():
         d = root / "cells" / cell.id
@@ -205,7 +219,7 @@ def run(grid: Grid | str | Path | dict, out: str | Path = "experiments", *, back
             counts["failed"] += 1
             outcomes[cell.id] = CellOutcome(cell.id, "failed", attempts[cell.id], out["seconds"], out["error"])
             retry = False
-        _write_status(root, outcomes)
+        _write_status(root, outcomes, earlier)
         left = total - counts["done"] - counts["failed"]
         mean = sum(cell_seconds) / len(cell_seconds) if cell_seconds else None
         eta = mean * left / max(1, workers) if mean is not None else None
@@ -220,6 +234,6 @@ def run(grid: Grid | str | Path | dict, out: str | Path = "experiments", *, back
             _ray_backend(jobs, grid, workers, submit_done)
         else:
             raise ConfigError(f"unknown backend {backend!r}: use 'local' or 'ray'")
-    _write_status(root, outcomes)
+    _write_status(root, outcomes, earlier)
     ordered = [outcomes[c.id] for c in grid.cells() if c.id in outcomes]
     return ExperimentResult(root, grid, ordered, time.perf_counter() - t0)
