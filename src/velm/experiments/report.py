@@ -59,12 +59,16 @@ def _read(path: Path) -> list[_Cell]:
     return cells
 
 
-def _curves(cells: list[_Cell], key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Mean, min and max over seeds of a per-episode column, on the episodes all seeds reached."""
+def _curves(cells: list[_Cell], key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Mean, min and max over seeds of a per-episode column at each episode that some seed reached, and the
+    number of seeds behind each point (a run that stopped early contributes only its own episodes)."""
     series = [np.array([float(m[key]) for m in c.metrics]) for c in cells]
-    n = min(len(s) for s in series)
-    stack = np.stack([s[:n] for s in series])
-    return np.arange(n), stack.mean(0), stack.min(0), stack.max(0)
+    n = max(len(s) for s in series)
+    stack = np.full((len(series), n), np.nan)
+    for i, s in enumerate(series):
+        stack[i, :len(s)] = s
+    count = np.sum(np.isfinite(stack), axis=0)
+    return np.arange(n), np.nanmean(stack, 0), np.nanmin(stack, 0), np.nanmax(stack, 0), count
 
 
 def _fmt(x: Any, digits: int = 3) -> str:
@@ -97,9 +101,13 @@ def _figure(groups: dict[str, dict[str, list[_Cell]]], key: str, ylabel: str, ou
     colours = {"velm": "#1f77b4", "sac": "#d62728"}
     for ax, b in zip(axes.flat, names):
         for method, cells in groups[b].items():
-            x, mean, lo, hi = _curves(cells, key)
+            x, mean, lo, hi, count = _curves(cells, key)
             c = colours.get(method, None)
-            ax.plot(x, mean, color=c, lw=1.4, label=method)
+            full = count == len(cells)
+            k = int(np.argmin(full)) if not full.all() else len(x)   # first episode some seed did not reach
+            ax.plot(x[:k], mean[:k], color=c, lw=1.4, label=method)
+            if k < len(x):   # dashed: fewer seeds (a run stopped early)
+                ax.plot(x[max(k - 1, 0):], mean[max(k - 1, 0):], color=c, lw=1.0, ls="--")
             ax.fill_between(x, lo, hi, color=c, alpha=0.2, lw=0)
         ax.set_title(b, fontsize=10)
         ax.set_xlabel("real episodes", fontsize=8)
@@ -125,9 +133,10 @@ def report(path: str | Path) -> Path:
     for c in cells:
         groups.setdefault(c.benchmark, {}).setdefault(c.method, []).append(c)
     methods = sorted({c.method for c in cells}, key=lambda m: (m != "velm", m))
-    _figure(groups, "return", "episode return", path / "figure4.png", "Figure 4: return vs real episodes (mean, min–max over seeds)")
+    _figure(groups, "return", "episode return", path / "figure4.png",
+            "Figure 4: return vs real episodes (mean, min–max over seeds; dashed: not all seeds)")
     _figure(groups, "cumulative_unsafe_steps", "cumulative unsafe steps", path / "figure5.png",
-            "Figure 5: cumulative unsafe steps vs real episodes (mean, min–max over seeds)")
+            "Figure 5: cumulative unsafe steps vs real episodes (mean, min–max over seeds; dashed: not all seeds)")
 
     rows = []
     for b, by_m in groups.items():
