@@ -16,13 +16,14 @@ from velm.shield.bench import bench_shield, format_table  # noqa: E402
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--benchmarks", default="pendulum,acc,obstacle,cartpole,lalo")
+    ap.add_argument("--benchmarks", default="", help="comma-separated names (default: all ten)")
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("-v", "--verbose", action="store_true")
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING)
-    rows = bench_shield(args.benchmarks.split(","), episodes=args.episodes, seed=args.seed)
+    names = [n for n in args.benchmarks.split(",") if n] or None
+    rows = bench_shield(names, episodes=args.episodes, seed=args.seed)
     print(format_table(rows))
     for r in rows:
         if not r["verified"]:
