@@ -91,7 +91,10 @@ class Shield:
         self.box_lo = np.ascontiguousarray(boxes[..., 0])
         self.box_hi = np.ascontiguousarray(boxes[..., 1])
         self._width = np.maximum(self.box_hi - self.box_lo, 1e-12)
+        self._lo_rows = self.box_lo.tolist()   # per-box lists for the pure-Python fast path
+        self._hi_rows = self.box_hi.tolist()
         self.target_ok = np.asarray(verified.box_loss, dtype=float) == 0.0
+        self._ok_rows = self.target_ok.tolist()
         self.enclosure = PointEnclosure(model, state_clip)
         self.coords = verified.coords
         self._ident = self.coords.identity
@@ -120,14 +123,17 @@ class Shield:
         start = (time.perf_counter(), time.process_time())
         return self._filter(np.asarray(state, dtype=float), int(t), np.asarray(proposed, dtype=float), start)
 
-    def _lands_in_a_box(self, s: np.ndarray, a: np.ndarray, j: int) -> bool:
-        """Whether the sound enclosure of T F(s, a) lies in a verified target box B_0..B_{j-1}."""
-        if self._ident:
-            lo, hi = self.enclosure(s, a)
-        else:
-            flo, fhi = self.enclosure.bounds(s, a)
-            lo, hi = interval_matvec_point(self._Tl, flo, fhi)
-            lo, hi = np.array(lo), np.array(hi)
+    def _lands_in_a_box(self, s: np.ndarray, a: np.ndarray, j: int, likely: int) -> bool:
+        """Whether the sound enclosure of T F(s, a) lies in a verified target box B_0..B_{j-1}; box ``likely``
+        (the next box of the tube) is tested first, in pure Python."""
+        lo, hi = self.enclosure.bounds(s, a)
+        if not self._ident:
+            lo, hi = interval_matvec_point(self._Tl, lo, hi)
+        if likely < j and self._ok_rows[likely]:
+            blo, bhi = self._lo_rows[likely], self._hi_rows[likely]
+            if all(x >= y for x, y in zip(lo, blo)) and all(x <= y for x, y in zip(hi, bhi)):
+                return True
+        lo, hi = np.array(lo), np.array(hi)
         fits = ((lo >= self.box_lo[:j]) & (hi <= self.box_hi[:j])).all(axis=1) & self.target_ok[:j]
         return bool(fits.any())
 
@@ -136,27 +142,33 @@ class Shield:
         j = min(t + 1, self.H) + 1
         st = self.stats
         st.steps += 1
-        if self._lands_in_a_box(s, a_nn, j):
+        if self._lands_in_a_box(s, a_nn, j, j - 1):
             st.seconds += time.perf_counter() - start[0]
             st.cpu_seconds += time.process_time() - start[1]
             return a_nn, False
         i_max = min(t, self.H - 1)
         if self._ident:
-            z, zlo, zhi = s, s, s
+            z = s
+            zlo = zhi = s.tolist()
         else:
             z = self._T @ s
             sl = s.tolist()
             zlo, zhi = interval_matvec_point(self._Tl, sl, sl)
-            zlo, zhi = np.array(zlo), np.array(zhi)
-        inside = ((zlo >= self.box_lo[:i_max + 1]) & (zhi <= self.box_hi[:i_max + 1])).all(axis=1)
-        idx = np.flatnonzero(inside)
-        if idx.size:
-            i = int(idx[-1])
+        blo, bhi = self._lo_rows[i_max], self._hi_rows[i_max]
+        if all(x >= y for x, y in zip(zlo, blo)) and all(x <= y for x, y in zip(zhi, bhi)):
+            i, found = i_max, True     # the largest admissible index: no other box can be better
         else:
-            st.model_outside += 1
-            i = self._nearest(z[None], np.array([i_max]))[0]
+            inside = ((np.array(zlo) >= self.box_lo[:i_max + 1])
+                      & (np.array(zhi) <= self.box_hi[:i_max + 1])).all(axis=1)
+            idx = np.flatnonzero(inside)
+            found = bool(idx.size)
+            if found:
+                i = int(idx[-1])
+            else:
+                st.model_outside += 1
+                i = self._nearest(z[None], np.array([i_max]))[0]
         action = np.minimum(np.maximum(self._Kz[i] @ z + self._bz[i], self.low), self.high)
-        if idx.size and not self._lands_in_a_box(s, action, j):
+        if found and not self._lands_in_a_box(s, action, j, min(i + 1, j - 1)):
             # the boxes are inductive for the exact action K T s + b; the double one differs by rounding
             st.unproven_fallbacks += 1
         st.interventions += 1
