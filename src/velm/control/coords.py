@@ -220,10 +220,9 @@ def _from_dyadic(T: np.ndarray) -> Coordinates:
 
 
 def closed_loop_matrix(model, K: np.ndarray, b: np.ndarray, s0: np.ndarray, low: np.ndarray,
-                       high: np.ndarray, h: float = 1e-6, tail: float = 1.0) -> np.ndarray:
+                       high: np.ndarray, h: float = 1e-6) -> np.ndarray:
     """Average over the nominal trajectory from s0 of d f(s, clip(K_t s + b_t)) / ds (finite differences;
-    only chooses coordinates, soundness does not depend on it). ``tail`` < 1 averages over the last fraction
-    of the steps only (the settled loop, after an early saturated phase)."""
+    only chooses coordinates, soundness does not depend on it)."""
     n, m = model.n_state, model.n_action
     H = K.shape[0]
     S = np.empty((H, n))
@@ -240,6 +239,5 @@ def closed_loop_matrix(model, K: np.ndarray, b: np.ndarray, s0: np.ndarray, low:
     A = np.transpose(A, (0, 2, 1))  # (H, n, n): column j = derivative along s_j
     B = np.transpose(B, (0, 2, 1))  # (H, n, m)
     Acl = A + np.einsum("hnm,hmk->hnk", B * free[:, None, :], K)
-    first = min(H - 1, int(round(H * (1.0 - tail))))
-    out = Acl[first:].mean(axis=0)
+    out = Acl.mean(axis=0)
     return out if np.all(np.isfinite(out)) else np.eye(n)
