@@ -72,12 +72,13 @@ def test_mc_containment_full_horizon(name, eps):
     case = benchmark_case(name, eps=eps)
     res = reach(case.model, case.controller, case.init_box, case.horizon, spec=case.spec,
                 state_clip=case.state_clip)
-    if eps > 1e-3 and res.status != "ok":
-        pytest.skip(f"{name}: {res.status} at eps={eps} (no claim to check)")
-    assert res.status == "ok"
+    # at eps = 1e-2 four benchmarks diverge (docs/soundness.md §6a): the steps before the failure still claim
+    T = case.horizon if res.status == "ok" or eps <= 1e-3 else res.failed_step - 1
+    if T == case.horizon:
+        assert res.status == "ok"
     for noise in (("random", "bang") if eps else ("none",)):
         traj = _mc(case, case.horizon, 10_000, noise, seed=3)
-        _check_contained(res.boxes, traj, res.atom_upper, case.spec)
+        _check_contained(res.boxes[:T + 1], traj[:T + 1], res.atom_upper[:T + 1], case.spec)
 
 
 def test_tightness_without_noise():

@@ -249,3 +249,38 @@ def test_linear_head_program_encloses_arb():
             for i, e in enumerate(exprs):
                 exact = arb_eval(e, env)
                 assert _within(Bs, TM(out[:, i], orad[:, i]), s, z, exact), (i, s)
+
+
+@pytest.mark.parametrize("n,k", [(2, 4), (4, 4), (3, 5)])
+def test_power_table_encloses_exact_powers(n, k):
+    """Every F^j of the shared power table (the intrinsics' series) encloses the arb power of F + delta,
+    for both product paths (0/1 matrices for small bases, gathers otherwise)."""
+    rng = np.random.default_rng(10 * n + k)
+    Bs = basis(n, k)
+    B = 5
+    F = _random_tm(Bs, rng, B, 0.9, 3e-4)
+    F.coef[:, 0] = 0.0
+    dF = _hidden(rng, F, B)
+    P, pr, S = Bs.power_table(F, k)
+    assert np.all(S >= np.abs(P).sum(-1) * (1 - 1e-15))
+    for z in _points(rng, n, 6):
+        for i in range(B):
+            A = _poly_arb(Bs, F.coef[i], z) + arb(float(dF[i]))
+            for j in range(k):
+                tj = TM(P[:, j], pr[:, j])
+                assert _within(Bs, tj, i, z, A ** (j + 1)), (n, k, i, j)
+
+
+def test_power_table_cross_terms_are_attained():
+    """F linear with positive coefficients and remainder +r at z = 1: (a + r)^j - a^j is attained, so an
+    under-estimated cross term of any power fails."""
+    Bs = basis(3, 4)
+    F = TM(np.zeros((1, Bs.N)), np.array([0.05]))
+    F.coef[0, Bs.linear_index] = [0.2, 0.3, 0.1]
+    P, pr, _ = Bs.power_table(F, 4)
+    z = np.ones(3)
+    A = _poly_arb(Bs, F.coef[0], z) + arb(0.05)
+    for j in range(4):
+        assert _within(Bs, TM(P[:, j], pr[:, j]), 0, z, A ** (j + 1)), j
+        d = A ** (j + 1) - _poly_arb(Bs, P[0, j], z)
+        assert float(d.mid()) > 0.9 * float(pr[0, j])  # nearly attained: no slack to hide a missing term

@@ -41,6 +41,14 @@ __all__ = ["ReachResult", "BatchReachResult", "StepTM", "CompiledModel", "compil
 log = logging.getLogger(__name__)
 _sum = np.add.reduce
 
+
+def _all(x: np.ndarray) -> bool:
+    return bool(np.logical_and.reduce(x, axis=None))
+
+
+def _any(x: np.ndarray) -> bool:
+    return bool(np.logical_or.reduce(x, axis=None))
+
 OK = "ok"
 DIVERGED = "diverged"
 DENOM = "denominator may vanish"
@@ -49,7 +57,8 @@ DENOM = "denominator may vanish"
 # ----------------------------------------------------------------------------------------- results
 @dataclass
 class StepTM:
-    """The set at one step: ``{ coef(z) + [-rad, rad] }`` over z in [-1,1]^n, with x0 = center + scale * z."""
+    """The set at one step: ``{ coef(z) + [-rad, rad] }`` over z in [-1,1]^n, with x0 = center + scale * z
+    (scale is 0 along a side where the initial box is a point)."""
 
     coef: np.ndarray  # (n, N)
     rad: np.ndarray  # (n,) box radius of the symbolic remainder
@@ -182,28 +191,38 @@ def split_box(box: Any, parts_per_dim: int | Sequence[int]) -> np.ndarray:
 
 
 def _inside(R: Interval, Ub: Interval, region: tuple, m: int) -> bool:
-    ok = bool(np.all(R.lo >= region[0]) and np.all(R.hi <= region[1]))
+    ok = _all((R.lo >= region[0]) & (R.hi <= region[1]))  # NaN: not inside
     if ok and m:
-        ok = bool(np.all(Ub.lo >= region[2]) and np.all(Ub.hi <= region[3]))
+        ok = _all((Ub.lo >= region[2]) & (Ub.hi <= region[3]))
     return ok
 
 
-def _eval_jacobian(cm: "CompiledModel", R: Interval, Ub: Interval, low, high, Jlo, Jhi, pad: float):
+def _eval_jacobian(cm: "CompiledModel", R: Interval, Ub: Interval, low, high, Jlo, Jhi, pad: float,
+                   shift_R=None, shift_U=None):
     """Fill the dynamic entries of Jlo/Jhi with interval derivatives over R x Ub padded by ``pad`` times its
-    width (the padding lets later steps reuse it). Falls back to the unpadded region when the padded one
-    would contain a vanishing denominator. Returns the region used and the may-vanish mask."""
-    def padded(iv: Interval, lo_b=None, hi_b=None) -> Interval:
+    width and stretched by ``shift`` = (lo, hi) moves (the expected drift and growth of the sets over the next
+    steps), so that later
+    steps can reuse it. Falls back to the unpadded region when the padded one would contain a vanishing
+    denominator. Returns the region used and the may-vanish mask."""
+    def padded(iv: Interval, shift, lo_b=None, hi_b=None) -> Interval:
         w = iv.hi - iv.lo
         extra = pad * w + pad * 1e-3 * (1.0 + np.abs(iv.lo) + np.abs(iv.hi))
-        lo, hi = next_down(iv.lo - extra), next_up(iv.hi + extra)
+        lo, hi = iv.lo - extra, iv.hi + extra
+        if shift is not None:
+            lo = np.minimum(lo, lo + shift[0])
+            hi = np.maximum(hi, hi + shift[1])
+        lo, hi = next_down(lo), next_up(hi)
         if lo_b is not None:
             lo, hi = np.maximum(lo, lo_b), np.minimum(hi, hi_b)
+        # any region containing R x Ub is sound; keep R x Ub itself if the arithmetic went wrong
+        lo = np.where(lo <= iv.lo, lo, iv.lo)
+        hi = np.where(hi >= iv.hi, hi, iv.hi)
         return Interval._raw(lo, hi)
 
     n, m = cm.n, cm.m
     for attempt in (0, 1):
-        Rp = padded(R) if attempt == 0 and pad > 0 else R
-        Up = padded(Ub, low, high) if attempt == 0 and pad > 0 and m else Ub
+        Rp = padded(R, shift_R) if attempt == 0 and pad > 0 else R
+        Up = padded(Ub, shift_U, low, high) if attempt == 0 and pad > 0 and m else Ub
         ins = [Rp[:, i] for i in range(n)] + [Up[:, j] for j in range(m)]
         jvals, jbad = run_interval(cm.jac, ins)
         if jbad.any() and attempt == 0 and pad > 0:
@@ -213,6 +232,17 @@ def _eval_jacobian(cm: "CompiledModel", R: Interval, Ub: Interval, low, high, Jl
             Jhi[:, i, j] = iv.hi
         return (Rp.lo, Rp.hi, Up.lo, Up.hi), jbad
     raise AssertionError("unreachable")
+
+
+#: the Jacobian lookahead stretches each side of the region by at most this fraction of its width, which
+#: bounds what it can cost in tightness (sets that move fast relative to their size re-evaluate instead)
+JAC_STRETCH_MAX = 0.25
+
+
+def _stretch(iv: Interval, prev: Interval, steps: float, cap: float) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) shifts: ``steps`` times the last move of each endpoint, each at most ``cap`` times the width."""
+    lim = cap * (iv.hi - iv.lo)
+    return (np.maximum(steps * (iv.lo - prev.lo), -lim), np.minimum(steps * (iv.hi - prev.hi), lim))
 
 
 def _matvec_up(A: np.ndarray, x: np.ndarray, Bs: Basis) -> np.ndarray:
@@ -239,21 +269,29 @@ def reach_batch(
     t0: int = 0,
     divergence: float = 1e8,
     jac_pad: float = 0.02,
+    jac_lookahead: float | None = None,
+    rescale: bool = False,
 ) -> BatchReachResult:
     """Reachable-set enclosures for B controllers and/or B initial boxes in one vectorised computation.
 
     K: (B, H, m, n), b: (B, H, m); step t uses index min(t0 + t, H - 1). init_boxes: (n, 2) shared or
     (B, n, 2). Returns boxes (B, horizon + 1, n, 2); with ``spec`` also sound per-step atom upper bounds
     computed on the Taylor models, the per-step loss and the loss over steps 1..horizon.
+
+    Tuning (every value is sound; see docs/soundness.md §6): ``jac_pad`` pads the box the interval Jacobian
+    is evaluated on (relative to its width) and ``jac_lookahead`` stretches it by that many times the last
+    step's move, so that later steps can reuse it (None: 4 for Jacobians with sin/cos/exp/division, else 0);
+    ``rescale=True`` applies the cutoff in Flow*'s normalised units (relative to each state's range
+    magnitude) instead of absolutely (§6a: otherwise the per-step normalisation is a no-op here).
     """
     with np.errstate(all="ignore"):
         return _reach_batch(model, K, b, low, high, init_boxes, horizon, spec=spec, order=order, cutoff=cutoff,
                             remainder_queue=remainder_queue, state_clip=state_clip, keep_tms=keep_tms, t0=t0,
-                            divergence=divergence, jac_pad=jac_pad)
+                            divergence=divergence, jac_pad=jac_pad, jac_lookahead=jac_lookahead, rescale=rescale)
 
 
 def _reach_batch(model, K, b, low, high, init_boxes, horizon, *, spec, order, cutoff, remainder_queue, state_clip,
-                 keep_tms, t0, divergence, jac_pad) -> BatchReachResult:
+                 keep_tms, t0, divergence, jac_pad, jac_lookahead, rescale) -> BatchReachResult:
     start = time.perf_counter()
     cm = compile_model(model)
     n, m = cm.n, cm.m
@@ -287,6 +325,9 @@ def _reach_batch(model, K, b, low, high, init_boxes, horizon, *, spec, order, cu
     low = np.broadcast_to(np.asarray(low, dtype=float), (m,))
     high = np.broadcast_to(np.asarray(high, dtype=float), (m,))
     eps = np.asarray(model.eps, dtype=float)
+    if jac_lookahead is None:  # stretch only Jacobians that are costly to evaluate (intrinsics, divisions)
+        costly = cm.jac is not None and any(op.code in ("sin", "cos", "exp", "recip") for op in cm.jac.ops)
+        jac_lookahead = 4.0 if costly else 0.0
     Q = max(1, int(remainder_queue))
     Bs = basis(n, order)
     N = Bs.N
@@ -308,18 +349,23 @@ def _reach_batch(model, K, b, low, high, init_boxes, horizon, *, spec, order, cu
         Am, Ar, c_hi = _linear_atom_tables(tuple((tuple(atoms[i].coeffs_exact), atoms[i].const_exact)
                                                 for i in lin_idx))
         ar_any = bool(np.any(Ar))
-        aAm_T = np.abs(Am).T
     poly_progs = [_compile_atom(atoms[i].expr, sym_state) for i in poly_idx]
     atom_upper = np.full((Bn, horizon + 1, len(atoms)), np.inf) if atoms else None
 
     # ---- initial state: x = c + r z
     center = boxes0[..., 0] * 0.5 + boxes0[..., 1] * 0.5
-    scale = next_up(np.maximum(boxes0[..., 1] - center, center - boxes0[..., 0]))
+    half = np.maximum(boxes0[..., 1] - center, center - boxes0[..., 0])
+    # a difference rounds to 0 only when it is exactly 0 (gradual underflow): then the side is the point
+    # c itself and its scale is 0 (no subnormal coefficients, which are slow in hardware)
+    scale = np.where(half == 0.0, 0.0, next_up(half))
     p = np.zeros((Bn, n, N))
     p[:, :, 0] = center
     if order >= 1:
         p[:, np.arange(n), Bs.linear_index] = scale
-    G = np.zeros((Bn, n, Q * n))  # block i = columns [i n, (i+1) n), a ring buffer of Q blocks
+    # the symbolic remainder: block i = columns [i n, (i+1) n), a ring buffer of Q blocks; two buffers
+    # are swapped every step (G_{t+1} = [Phi G_t, diag(r)] is written into the other one)
+    G = np.zeros((Bn, n, Q * n))
+    G_other = np.zeros((Bn, n, Q * n))
     diag = np.arange(n)
     g = np.zeros((Bn, n))  # upper bound of sum |G| per row (box radius of the symbolic remainder)
     out = np.full((Bn, horizon + 1, n, 2), np.nan)
@@ -330,105 +376,185 @@ def _reach_batch(model, K, b, low, high, init_boxes, horizon, *, spec, order, cu
     tms: list[list[StepTM]] | None = [[] for _ in range(Bn)] if keep_tms else None
     gn = gamma(n + 1)
     gm = gamma(m + 1)
+    n_lin = len(lin_idx)
 
-    def record_atoms(t: int, p: np.ndarray, G: np.ndarray, used: int, g: np.ndarray, box_lo, box_hi) -> None:
-        if not atoms:
-            return
-        vals = np.full((Bn, len(atoms)), np.inf)
-        if lin_idx:
-            lc = np.matmul(Am, p)
-            err = gn * (_sum(np.abs(p), -1) @ aAm_T)
-            down, upb = Bs.poly_bounds(lc)
-            AG = np.matmul(Am, G[:, :, :used])  # (B, a, used)
-            sg = _sum(np.abs(AG), -1) + gn * (g @ aAm_T)
-            tot = upb + err + sg
-            if ar_any:  # inexact atom coefficients: |(a - a_m) s| <= a_r |s|
-                tot = tot + np.maximum(np.abs(box_lo), np.abs(box_hi)) @ Ar.T
-            hi = next_up(lc[..., 0] + Bs.up(tot))
-            hi = next_up(hi + c_hi)
-            vals[:, lin_idx] = hi
-        for j, prog in zip(poly_idx, poly_progs):
-            ins = [TM(p[:, i], g[:, i]) for i in range(n)]
-            (res,), _ = run_tm(prog, Bs, ins, (Bn,))
-            vals[:, j] = Bs.range(res).hi
-        vals[~alive] = np.inf
-        atom_upper[:, t] = vals
+    # controller index per step; a new controller only where K or b changes (constant gains are common)
+    kidx = np.minimum(t0 + np.arange(max(horizon, 1)), Hk - 1)
+    same = np.zeros(len(kidx), dtype=bool)
+    if len(kidx) > 1:
+        a_, b_ = kidx[1:], kidx[:-1]
+        same[1:] = (a_ == b_) | (np.all(K[:, a_] == K[:, b_], axis=(0, 2, 3)) & np.all(b[:, a_] == b[:, b_], axis=(0, 2)))
+
+    def rows_matrix(t: int) -> np.ndarray:
+        """(B, n_lin + m, n): the linear atoms' coefficients over the controller gains of step t."""
+        Kt = K[:, kidx[min(t, len(kidx) - 1)]]
+        if not n_lin:
+            return Kt
+        return np.concatenate([np.broadcast_to(Am, (Bn, n_lin, n)), Kt], axis=1)
 
     def keep(p: np.ndarray, g: np.ndarray) -> None:
         if tms is not None:
             for i in range(Bn):
                 tms[i].append(StepTM(p[i].copy(), g[i].copy(), Bs.exponents, center[i], scale[i]))
 
+    def observe(t: int, p: np.ndarray, G: np.ndarray, used: int, g: np.ndarray, M: np.ndarray, aM: np.ndarray,
+                box: tuple | None):
+        """Range and box of the set p + G e, the atom bounds of step t and the controller's TM for step t.
+
+        One product ``M p`` gives the linear atoms ``a_m . p`` and ``K_t p``; one ``poly_bounds3`` bounds them
+        together with p; one ``M G`` gives the atoms' and the controller's share of the symbolic part."""
+        nr = M.shape[1]
+        if nr:
+            Z = np.matmul(M, p)  # (B, nr, N)
+            if N <= 64:  # small arrays: one call on the stacked rows is cheaper
+                b3 = Bs.poly_bounds3(np.concatenate([p, Z], axis=1))
+                bz = b3[:, n:]
+            else:  # large ones: no big temporary
+                b3 = Bs.poly_bounds3(p)
+                bz = Bs.poly_bounds3(Z)
+            # rounding of M p and of M G (dot products of n terms), |M| (sum|p| and g) in one product
+            sg = np.empty((Bn, n, 2))
+            sg[:, :, 0] = b3[:, :n, 2]
+            sg[:, :, 1] = g
+            e2 = gn * np.matmul(aM, sg)  # (B, nr, 2)
+            if used:
+                MG = _sum(np.abs(np.matmul(M, G[:, :, :used])), -1)  # (B, nr)
+            else:
+                MG = 0.0
+        else:
+            b3 = Bs.poly_bounds3(p)
+        prange = Bs.range_from(p[:, :, 0], b3[:, :n], zero_rad)
+        lo = next_down(prange.lo - g)
+        hi = next_up(prange.hi + g)
+        if box is not None:
+            lo, hi = box
+        if n_lin:
+            tot = bz[:, :n_lin, 1] + e2[:, :n_lin, 0] + e2[:, :n_lin, 1]
+            tot = tot + MG[:, :n_lin] if used else tot
+            if ar_any:  # inexact atom coefficients: |(a - a_m) s| <= a_r |s|
+                tot = tot + np.maximum(np.abs(lo), np.abs(hi)) @ Ar.T
+            vals = next_up(next_up(Z[:, :n_lin, 0] + Bs.up(tot)) + c_hi)
+        if atoms:
+            if poly_idx:
+                allv = np.full((Bn, len(atoms)), np.inf)
+                if n_lin:
+                    allv[:, lin_idx] = vals
+                for j, prog in zip(poly_idx, poly_progs):
+                    ins = [TM(p[:, i], g[:, i]) for i in range(n)]
+                    (res,), _ = run_tm(prog, Bs, ins, (Bn,))
+                    allv[:, j] = Bs.range(res).hi
+                vals = allv
+            if not _all(alive):
+                vals = np.where(alive[:, None], vals, np.inf)
+            atom_upper[:, t] = vals
+        ctl = None
+        if m and t < horizon:
+            bt = b[:, kidx[t]]
+            vc = Z[:, n_lin:].copy()
+            vc[:, :, 0] += bt
+            c0 = vc[:, :, 0]
+            vrad = Bs.up(e2[:, n_lin:, 0] + U * np.abs(c0))
+            bv = bz[:, n_lin:]
+            # the controller over the whole set: K (p + G e) + b, |K G e| <= sum |fl(K G)| + gn |K| g
+            kg = e2[:, n_lin:, 1] + MG[:, n_lin:] if used else e2[:, n_lin:, 1]
+            V = Bs.range_from(c0, bv, vrad + kg)  # contains the range of v = K p + b (vrad alone)
+            ctl = (TM(vc, vrad), bv, V)
+        return prange, lo, hi, ctl
+
     Jlo = np.broadcast_to(cm.const_jac_lo, (Bn, n, n + m)).copy()  # dynamic entries overwritten each step
     Jhi = np.broadcast_to(cm.const_jac_hi, (Bn, n, n + m)).copy()
     zero_rad = np.zeros((Bn, n))
     jac_region = None
     n_jac = 0
-    prange = Bs.range(TM(p, zero_rad))
-    record_atoms(0, p, G, 0, g, boxes0[..., 0], boxes0[..., 1])
+    jac_version = 0
+    phi_key = phi_code = None
+    R_prev = U_prev = None
+    M = rows_matrix(0)
+    aM = np.abs(M)
+    prange, _, _, ctl = observe(0, p, G, 0, g, M, aM, (boxes0[..., 0], boxes0[..., 1]))
     keep(p, g)
 
     for t in range(horizon):
-        kt = min(t0 + t, Hk - 1)
+        kt = kidx[t]
         Kt = K[:, kt]
-        bt = b[:, kt]
         # -------- controller on the polynomial part: v = K p + b, u = clip(v)
-        vc = Kt @ p
-        vc[:, :, 0] += bt
-        verr = gn * (np.abs(Kt) @ _sum(np.abs(p), -1)[..., None])[..., 0] + U * np.abs(vc[:, :, 0])
-        v = TM(vc, Bs.up(verr))
-        vrange = Bs.range(v)
-        u = Bs.clip(v, low, high, rng=vrange)
-        # -------- f on the polynomial part
         if m:
+            v, bv, V = ctl
+            if _all((V.lo >= low) & (V.hi <= high)):  # then also the range of v is inside
+                u = v
+            else:
+                u = Bs.clip(v, low, high, rng=Bs.range_from(v.coef[:, :, 0], bv, v.rad))
             ic = np.concatenate([p, u.coef], axis=1)
             ir = np.concatenate([zero_rad, u.rad], axis=1)
         else:
             ic, ir = p, zero_rad
+        # -------- f on the polynomial part
         qc, qr, bad = run_tm_stacked(cm.f, Bs, ic, ir)
-        qtm = Bs.sweep(TM(qc, qr), cutoff)
+        if rescale:  # Flow*'s x = c0 + S r: the cutoff applies to the coefficients of r = (x - c0) / S
+            bq = Bs.poly_bounds3(qc)
+            thr = cutoff * np.maximum(bq[..., 0], bq[..., 1])
+            qtm = Bs.sweep(TM(qc, qr), thr[..., None])
+        else:
+            qtm = Bs.sweep(TM(qc, qr), cutoff)
         qc, qr = qtm.coef, qtm.rad
         # -------- slopes over the whole step set
         R = Interval._raw(next_down(prange.lo - g), next_up(prange.hi + g))
-        kg = _matvec_up(np.abs(Kt), g, Bs)
-        V = Interval._raw(next_down(vrange.lo - kg), next_up(vrange.hi + kg))
-        Ub = V.clip(low, high)
-        inside = (V.lo >= low) & (V.hi <= high)
-        flat = (V.hi <= low) | (V.lo >= high)
-        lam_m = np.where(inside, 1.0, np.where(flat, 0.0, 0.5))
-        lam_r = np.where(inside | flat, 0.0, 0.5)
+        if m:
+            Ub = Interval._raw(np.minimum(np.maximum(V.lo, low), high), np.minimum(np.maximum(V.hi, low), high))
+            inside = (V.lo >= low) & (V.hi <= high)
+            all_inside = bool(_all(inside))
+            code = None if all_inside else (inside.astype(np.int8) + 2 * ((V.hi <= low) | (V.lo >= high)))
+        else:
+            Ub, all_inside, code = Interval._raw(np.zeros((Bn, 0)), np.zeros((Bn, 0))), True, None
         if cm.jac is not None:
             # interval Jacobians over a padded region, reused while the step sets stay inside it
             if jac_region is None or not _inside(R, Ub, jac_region, m):
-                jac_region, jbad = _eval_jacobian(cm, R, Ub, low, high, Jlo, Jhi, jac_pad)
+                sR = sU = None
+                if jac_lookahead > 0 and R_prev is not None:  # stretch along the last step's moves
+                    sR = _stretch(R, R_prev, jac_lookahead, JAC_STRETCH_MAX)
+                    if m:
+                        sU = _stretch(Ub, U_prev, jac_lookahead, JAC_STRETCH_MAX)
+                jac_region, jbad = _eval_jacobian(cm, R, Ub, low, high, Jlo, Jhi, jac_pad, sR, sU)
                 bad = bad | jbad
-                Jm_all = Jlo * 0.5 + Jhi * 0.5
-                Jr_all = np.nextafter(np.maximum(Jhi - Jm_all, Jm_all - Jlo), np.inf)
+                jac_version += 1
                 n_jac += 1
-        elif t == 0:
+            R_prev, U_prev = R, Ub
+        key = (jac_version, kt if t == 0 or not same[t] else phi_key[1], all_inside)
+        if phi_key is None or key != phi_key or (code is not None and not np.array_equal(code, phi_code)):
             Jm_all = Jlo * 0.5 + Jhi * 0.5
             Jr_all = np.nextafter(np.maximum(Jhi - Jm_all, Jm_all - Jlo), np.inf)
-        Jxm, Jxr = Jm_all[:, :, :n], Jr_all[:, :, :n]
-        if m:
-            Jum, Jur = Jm_all[:, :, n:], Jr_all[:, :, n:]
-            LKm = lam_m[:, :, None] * Kt  # exact: lam in {0, 0.5, 1}
-            LKr = lam_r[:, :, None] * np.abs(Kt)
-            Cm = Jum @ LKm
-            aJum, aLKm = np.abs(Jum), np.abs(LKm)
-            Cr = aJum @ LKr + Jur @ aLKm + Jur @ LKr + gm * (aJum @ aLKm)
-            Phi = Jxm + Cm
-            Jr = Bs.up(Jxr + Cr + U * np.abs(Phi))
-        else:
-            Phi, Jr = Jxm, Jxr
+            Jxm, Jxr = Jm_all[:, :, :n], Jr_all[:, :, :n]
+            if m:
+                Jum, Jur = Jm_all[:, :, n:], Jr_all[:, :, n:]
+                aK = np.abs(Kt)
+                if all_inside:  # Lambda = I exactly
+                    Cm = Jum @ Kt
+                    Cr = Jur @ aK + gm * (np.abs(Jum) @ aK)
+                else:
+                    lam_m = np.where(inside, 1.0, np.where(code == 2, 0.0, 0.5))
+                    lam_r = np.where(code > 0, 0.0, 0.5)
+                    LKm = lam_m[:, :, None] * Kt  # exact: lam in {0, 0.5, 1}
+                    LKr = lam_r[:, :, None] * aK
+                    Cm = Jum @ LKm
+                    aJum, aLKm = np.abs(Jum), np.abs(LKm)
+                    Cr = aJum @ LKr + Jur @ aLKm + Jur @ LKr + gm * (aJum @ aLKm)
+                Phi = Jxm + Cm
+                Jr = Bs.up(Jxr + Cr + U * np.abs(Phi))
+            else:
+                Phi, Jr = Jxm, Jxr
+            # r gets Jr g (the slopes' radius) and gn |Phi| g (rounding of Phi G): one matrix
+            JrP = Bs.up(Jr + gn * np.abs(Phi))
+            phi_bad = ~np.isfinite(_sum(Phi.reshape(Bn, -1), 1) + _sum(JrP.reshape(Bn, -1), 1))
+            phi_key, phi_code = key, code
         # -------- symbolic remainder update
         w = t % Q
         used = min(t + 1, Q) * n
         ws = slice(w * n, (w + 1) * n)
-        Gn = np.zeros_like(G) if t + 1 < Q else np.empty_like(G)
+        Gn = G_other
         if t:
             prev = min(t, Q) * n
             np.matmul(Phi, G[:, :, :prev], out=Gn[:, :, :prev])
-        rnew = qr + _matvec_up(Jr, g, Bs) + eps + gn * _matvec_up(np.abs(Phi), g, Bs)
+        rnew = qr + _matvec_up(JrP, g, Bs) + eps
         if t >= Q:  # the oldest block is boxed into the new one
             rnew = rnew + _sum(np.abs(Gn[:, :, ws]), -1)
         rnew = Bs.up(rnew)
@@ -442,38 +568,37 @@ def _reach_batch(model, K, b, low, high, init_boxes, horizon, *, spec, order, cu
             if leave.any():
                 ct = Bs.clip(TM(qc, gnew), clip_lo, clip_hi)
                 qc = np.where(leave[:, None, None], ct.coef, qc)
-                Gc = np.zeros_like(Gn)
-                Gc[:, diag, w * n + diag] = ct.rad
-                Gn = np.where(leave[:, None, None], Gc, Gn)
+                li = np.nonzero(leave)[0]
+                Gn[li] = 0.0
+                Gn[li[:, None], diag[None, :], w * n + diag[None, :]] = ct.rad[li]
                 gnew = np.where(leave[:, None], Bs.up(ct.rad), gnew)
+        G_other = G
         p, G, g = qc, Gn, gnew
-        # -------- box, status
-        prange = Bs.range(TM(p, zero_rad))
-        lo = next_down(prange.lo - g)
-        hi = next_up(prange.hi + g)
-        # one sum per array: any inf or NaN entry makes the element's total non-finite
-        chk = _sum(hi - lo, 1) + _sum(g, 1) + _sum(Phi.reshape(Bn, -1), 1) + _sum(Jr.reshape(Bn, -1), 1)
-        fin = np.isfinite(chk)
-        big = np.maximum(np.abs(lo), np.abs(hi)).max(axis=1) > divergence
-        newly = alive & (bad | ~fin | big)
-        for i in np.nonzero(newly)[0]:
-            status[i] = DENOM if bad[i] else DIVERGED
-            failed[i] = t + 1
-            log.debug("reach: element %d %s at step %d", i, status[i], t + 1)
-        alive &= ~newly
-        if not alive.all():
+        # -------- box, atoms, next controller; status
+        if t + 1 < horizon and not same[t + 1]:
+            M = rows_matrix(t + 1)
+            aM = np.abs(M)
+        prange, lo, hi, ctl = observe(t + 1, p, G, used, g, M, aM, None)
+        # NaN, inf or beyond ``divergence`` (lo <= hi, so max(|lo|, |hi|) = max(-lo, hi))
+        big = ~(np.maximum(-lo, hi).max(axis=1) <= divergence)
+        newly = alive & (bad | big | phi_bad)
+        if _any(newly):
+            for i in np.nonzero(newly)[0]:
+                status[i] = DENOM if bad[i] else DIVERGED
+                failed[i] = t + 1
+                log.debug("reach: element %d %s at step %d", i, status[i], t + 1)
+            alive &= ~newly
             dead = ~alive
             p = np.where(dead[:, None, None], 0.0, p)
-            G = np.where(dead[:, None, None], 0.0, G)
+            G[dead] = 0.0
             g = np.where(dead[:, None], 0.0, g)
-            prange = Interval(np.where(dead[:, None], 0.0, prange.lo), np.where(dead[:, None], 0.0, prange.hi))
             lo = np.where(dead[:, None], -np.inf, lo)
             hi = np.where(dead[:, None], np.inf, hi)
+            prange, _, _, ctl = observe(t + 1, p, G, used, g, M, aM, (lo, hi))
         out[:, t + 1, :, 0] = lo
         out[:, t + 1, :, 1] = hi
-        record_atoms(t + 1, p, G, used, g, lo, hi)
         keep(p, g)
-        if not alive.any():
+        if not _any(alive):
             out[:, t + 2:, :, 0] = -np.inf
             out[:, t + 2:, :, 1] = np.inf
             break
@@ -508,6 +633,8 @@ def reach(
     t0: int = 0,
     split: int | None = None,
     divergence: float = 1e8,
+    jac_lookahead: float | None = None,
+    rescale: bool = False,
 ) -> ReachResult:
     """Reachable-set enclosure of one closed loop (see :func:`reach_batch`).
 
@@ -517,7 +644,7 @@ def reach(
     """
     start = time.perf_counter()
     opts = dict(spec=spec, order=order, cutoff=cutoff, remainder_queue=remainder_queue, state_clip=state_clip,
-                t0=t0, divergence=divergence)
+                t0=t0, divergence=divergence, jac_lookahead=jac_lookahead, rescale=rescale)
     K = np.asarray(controller.K)[None]
     b = np.asarray(controller.b)[None]
     res = reach_batch(model, K, b, controller.low, controller.high, init_box, horizon, keep_tms=keep_tms, **opts)

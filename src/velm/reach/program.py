@@ -180,18 +180,36 @@ def run_tm_stacked(prog: Program, B: Basis, coef: np.ndarray, rad: np.ndarray) -
     S = coef.shape[0]
     ins = [TM(coef[:, i], rad[:, i]) for i in range(prog.n_inputs)]
     regs, bad = _run_ops(prog, B, ins, (S,))
+    tab = _head_tables(prog)
     out = np.matmul(prog.lin_mid, coef)
     abs_in = np.add.reduce(np.abs(coef), -1)  # (S, n_in)
-    aL = np.abs(prog.lin_mid)
-    err = gamma(prog.n_inputs + 1) * (abs_in @ aL.T) + rad @ aL.T + (abs_in + rad) @ prog.lin_rad.T
+    # gamma |L_m| sum|X| + L_r sum|X| and (|L_m| + L_r) r_X, with the tables rounded up
+    err = abs_in @ tab["A_sum"] + rad @ tab["A_rad"]
     out[:, :, 0] += prog.const_mid
-    err = err + U * np.abs(out[:, :, 0]) + prog.const_rad
-    for i, r in enumerate(prog.rest):
-        if r >= 0:
-            t = regs[r]
+    err += tab["const_rad"] + U * np.abs(out[:, :, 0])  # the constant's rounding
+    if tab["rest_idx"]:
+        ri = tab["rest_idx"]
+        rt = [regs[prog.rest[i]] for i in ri]
+        for i, t in zip(ri, rt):
             out[:, i] += t.coef
-            err[:, i] += t.rad + U * np.add.reduce(np.abs(out[:, i]), -1)
+            err[:, i] += t.rad
+        err[:, ri] += U * np.add.reduce(np.abs(out[:, ri]), -1)  # one rounding per coefficient of the sums
     return out, B.up(err), bad
+
+
+def _head_tables(prog: Program) -> dict:
+    """Upper-rounded matrices of the linear head, computed once per program."""
+    tab = getattr(prog, "_head", None)
+    if tab is None:
+        aL = np.abs(prog.lin_mid)
+        g = gamma(prog.n_inputs + 1)
+        a_sum = np.nextafter(np.nextafter(g * aL, np.inf) + prog.lin_rad, np.inf)
+        a_rad = np.nextafter(aL + prog.lin_rad, np.inf)
+        rest_idx = [i for i, r in enumerate(prog.rest) if r >= 0]
+        tab = dict(A_sum=np.ascontiguousarray(a_sum.T), A_rad=np.ascontiguousarray(a_rad.T), const_rad=prog.const_rad,
+                   rest_idx=rest_idx)
+        prog._head = tab
+    return tab
 
 
 # ------------------------------------------------------------------------------------ executors

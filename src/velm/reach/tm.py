@@ -34,6 +34,7 @@ __all__ = ["Basis", "TM", "basis", "gamma"]
 
 U = 2.0**-53
 ETA = 2.0**-1074
+ETA_FLOOR = 2.0**-900
 #: Intrinsic expansions stop at the first order whose next term is below this (relative) size; the
 #: Lagrange remainder of the order actually used is always added, so this trades tightness, not soundness.
 SERIES_TOL = 1e-13
@@ -103,18 +104,17 @@ class Basis:
         counts = np.bincount(tt, minlength=N)
         self.small = N * len(tt) <= 4000
         if self.small:
-            self.sel_i = np.zeros((N, len(tt)))
-            self.sel_i[self.pi, np.arange(len(tt))] = 1.0
-            self.sel_j = np.zeros((N, len(tt)))
-            self.sel_j[self.pj, np.arange(len(tt))] = 1.0
-            self.scatter = np.zeros((len(tt), N))
-            self.scatter[np.arange(len(tt)), tt] = 1.0
+            # multiplication table: (a * b)_t = sum_i a_i b[multab[i, t]], index N standing for a zero
+            self.multab = np.full((N, N), N, dtype=np.intp)
+            self.multab[self.pi, tt] = self.pj
         self.P = len(tt)
         self.g_mul = gamma(int(counts.max()) + 1)
         self.g_lin = gamma(4)
         chain = N + self.P + (k + 1) ** 2 + 64
         self.upf = 1.0 + 2.0 * gamma(chain)
-        self.eta = chain * ETA
+        # the additive term must cover underflow along the chain (chain * 2^-1074); 2^-900 is far above it and
+        # keeps every bound a normal number (arithmetic on subnormals is ~100x slower in hardware)
+        self.eta = max(chain * ETA, ETA_FLOOR)
         # degree groups and the truncation mask
         D = np.zeros((N, k + 1))
         D[np.arange(N), self.deg] = 1.0
@@ -131,7 +131,18 @@ class Basis:
         self.nonconst[0] = False
         self.fact = np.array([float(math.factorial(j)) for j in range(k + 1)])
         self.alt_sign = np.array([(-1.0) ** j for j in range(k + 1)])
+        self._cycle = (np.arange(k + 1) % 4, (np.arange(k + 1) + 1) % 4)
         self.rec_rel = np.array([2.0 * gamma(2 * j + 4) for j in range(k + 1)])
+        # poly_bounds as two products: pos @ Wp + neg @ Wn gives (down, up, sum |c|), c = pos - neg
+        Wp = np.zeros((N, 3))
+        Wp[:, 0] = self.oddf
+        Wp[:, 1] = self.oddf + self.evenf
+        Wp[:, 2] = 1.0
+        Wn = Wp[:, [1, 0, 2]].copy()
+        self.Wp, self.Wn = Wp, Wn
+        # D with a column of ones: |a| @ D1 gives the degree masses and (last) sum |a|
+        self.D1 = np.concatenate([D, np.ones((N, 1))], axis=1)
+        self.trunc1 = np.concatenate([self.trunc_mask, np.zeros((1, k + 1))], axis=0)
         self.linear_index = np.array([index[tuple(np.eye(n, dtype=np.int64)[i])] for i in range(n)]) if k >= 1 else None
 
     # ------------------------------------------------------------------ helpers
@@ -151,24 +162,39 @@ class Basis:
     def abs_sum(self, coef: np.ndarray) -> np.ndarray:
         return _sum(np.abs(coef), -1)
 
-    def poly_bounds(self, coef: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Upper bounds (down, up) with p(z) in [c0 - down, c0 + up] on the domain.
+    def poly_bounds3(self, coef: np.ndarray) -> np.ndarray:
+        """(..., 3): upper bounds (down, up, sum |coef|) with p(z) in [c0 - down, c0 + up] on the domain.
 
-        Monomials with only even exponents lie in [0, 1]; the others in [-1, 1]."""
-        a = np.abs(coef)
+        Monomials with only even exponents lie in [0, 1], the others in [-1, 1]: with c = pos - neg
+        (pos = max(c, 0), neg = pos - c, both exact and >= 0), down = pos . odd + neg . (odd + even) and
+        up = pos . (odd + even) + neg . odd, sums of non-negative terms (two products with ``Wp``, ``Wn``)."""
         pos = np.maximum(coef, 0.0)
-        odd = a @ self.oddf
-        pe = pos @ self.evenf
-        ne = (a - pos) @ self.evenf  # a - pos = max(-coef, 0) exactly
-        return self.up(odd + ne), self.up(odd + pe)
+        return self.up(pos @ self.Wp + (pos - coef) @ self.Wn)
+
+    def poly_bounds(self, coef: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Upper bounds (down, up) with p(z) in [c0 - down, c0 + up] on the domain."""
+        b = self.poly_bounds3(coef)
+        return b[..., 0], b[..., 1]
 
     def range(self, t: TM) -> Interval:
         """A sound enclosure of the TM's values on the domain (polynomial plus remainder)."""
-        down, upb = self.poly_bounds(t.coef)
-        c0 = t.coef[..., 0]
-        lo = np.nextafter(c0 - self.up(down + t.rad), -np.inf)
-        hi = np.nextafter(c0 + self.up(upb + t.rad), np.inf)
+        b = self.poly_bounds3(t.coef)
+        return self.range_from(t.coef[..., 0], b, t.rad)
+
+    def range_from(self, c0: np.ndarray, b3: np.ndarray, rad: np.ndarray) -> Interval:
+        """The range from the constant terms, ``poly_bounds3`` and the remainder radii."""
+        du = self.up(b3[..., :2] + rad[..., None])
+        lo = np.nextafter(c0 - du[..., 0], -np.inf)
+        hi = np.nextafter(c0 + du[..., 1], np.inf)
         return Interval._raw(lo, hi)
+
+    def dev_mag(self, F: TM) -> np.ndarray:
+        """Upper bound of |F| on the domain for a TM without constant term: the magnitude S of its range
+        (the even-power-aware bound of :meth:`poly_bounds3`, never above sum |coef|) plus the remainder.
+        This is the scale of Flow*'s per-step normalisation x = c0 + S r, |r| <= 1; the intrinsics expand
+        around c0 and bound their Lagrange remainders with it."""
+        b = self.poly_bounds3(F.coef)
+        return self.up(np.maximum(b[..., 0], b[..., 1]) + F.rad)
 
     def nonconst_range(self, t: TM) -> Interval:
         """Enclosure of t - c0 (the TM without its constant term)."""
@@ -205,36 +231,38 @@ class Basis:
     def scale_interval(self, a: TM, iv: Interval) -> TM:
         return self.scale(a, iv.mid, iv.rad)
 
-    def sweep(self, a: TM, cutoff: float) -> TM:
-        """Move the non-constant coefficients below ``cutoff`` in magnitude into the remainder."""
-        if cutoff <= 0:
+    def sweep(self, a: TM, cutoff: float | np.ndarray) -> TM:
+        """Move the non-constant coefficients below ``cutoff`` in magnitude into the remainder (``cutoff`` may be
+        an array broadcasting against the coefficients, e.g. one threshold per TM of shape (..., 1))."""
+        if isinstance(cutoff, (int, float)) and cutoff <= 0:
             return a
-        small = (np.abs(a.coef) < cutoff) & self.nonconst
-        if not small.any():
+        ac = np.abs(a.coef)
+        small = ac < cutoff
+        small[..., 0] = False
+        if not np.logical_or.reduce(small, axis=None):
             return a
-        swept = _sum(np.where(small, np.abs(a.coef), 0.0), -1)
+        swept = _sum(np.where(small, ac, 0.0), -1)
         return TM(np.where(small, 0.0, a.coef), self.up(a.rad + swept))
 
     # ------------------------------------------------------------------ product
-    def mul(self, a: TM, b: TM, bD: tuple[np.ndarray, np.ndarray] | None = None) -> TM:
-        """a * b; ``bD`` optionally passes the precomputed (|b| @ D, its sum) of b (reused by powers)."""
-        if self.small:  # gather and scatter as 0/1 matrix products (exact selection; any summation order)
-            prod = (a.coef @ self.sel_i) * (b.coef @ self.sel_j)
-            c = prod @ self.scatter
+    def mul(self, a: TM, b: TM, bD: np.ndarray | None = None) -> TM:
+        """a * b; ``bD`` optionally passes the precomputed ``|b| @ D1`` of b (reused by powers)."""
+        if self.small:  # a @ M(b), M(b)[i, t] = b_j for the pair (i, j) -> t, else 0 (the same products)
+            c = (a.coef[..., None, :] @ self.mulmat(b.coef))[..., 0, :]
         else:
-            prod = a.coef[..., self.pi] * b.coef[..., self.pj]
-            c = np.add.reduceat(prod, self.starts, axis=-1)
-        A = np.abs(a.coef) @ self.D
-        sa = _sum(A, -1)
-        if bD is None:
-            B = np.abs(b.coef) @ self.D
-            sb = _sum(B, -1)
-        else:
-            B, sb = bD
-        trunc = _sum((A @ self.trunc_mask) * B, -1)
-        err = self.g_mul * sa * sb
-        cross = sa * b.rad + sb * a.rad + a.rad * b.rad
-        return TM(c, self.up(trunc + err + cross))
+            c = np.add.reduceat(a.coef[..., self.pi] * b.coef[..., self.pj], self.starts, axis=-1)
+        A = np.abs(a.coef) @ self.D1  # degree masses, then sum |a|
+        B = np.abs(b.coef) @ self.D1 if bD is None else bD
+        sa, sb = A[..., -1], B[..., -1]
+        # dropped pairs sum_{d1+d2>k} A_d1 B_d2; rounding g_mul sa sb; cross terms sa rb + sb ra + ra rb
+        trunc = _sum((A @ self.trunc1) * B[..., :-1], -1)
+        rest = sa * (self.g_mul * sb + b.rad) + a.rad * (sb + b.rad)
+        return TM(c, self.up(trunc + rest))
+
+    def mulmat(self, bc: np.ndarray) -> np.ndarray:
+        """(..., N, N): the matrix of multiplication by b (small bases): row i holds b_j at the target of (i, j)."""
+        ext = np.concatenate([bc, np.zeros(bc.shape[:-1] + (1,))], axis=-1)
+        return ext[..., self.multab]
 
     def square(self, a: TM) -> TM:
         return self.mul(a, a)
@@ -253,40 +281,69 @@ class Basis:
         return result
 
     # ------------------------------------------------------------------ intrinsics
-    def powers(self, F: TM, upto: int, cache: list[TM] | None = None) -> list[TM]:
-        """[F, F^2, ..., F^upto]; ``cache`` (a list for the same F) is extended in place and reused."""
-        pw = cache if cache is not None else []
-        if not pw:
-            pw.append(F)
-        if len(pw) < upto:
-            FD = np.abs(F.coef) @ self.D
-            FD = (FD, _sum(FD, -1))
-            while len(pw) < upto:
-                pw.append(self.mul(pw[-1], F, FD))
-        return pw
+    def power_table(self, F: TM, upto: int, cache: dict | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Coefficients P (..., upto, N), radii pr (..., upto) and sums S = sum |P| of F, F^2, ..., F^upto.
+
+        F^j = F^(j-1) * F as in :meth:`mul`, with the F side prepared once and the bounds of all products
+        taken together: ``|F^(j-1)| . Vb`` is the dropped pairs, the rounding ``g_mul sa sb`` and the cross
+        term ``sa rb`` of the product, and r_j = |F^(j-1)| . Vb + r_(j-1) (sb + rb) adds ``ra (sb + rb)``.
+        ``cache`` (a dict for the same F) keeps the table for a later call with the same or a lower order."""
+        hit = None if cache is None else cache.get("table")
+        if hit is not None and hit[0].shape[-2] >= upto:
+            P, pr, S = hit
+            return P[..., :upto, :], pr[..., :upto], S[..., :upto]
+        fc = F.coef
+        shape = F.rad.shape
+        P = np.empty(shape + (upto, self.N))
+        P[..., 0, :] = fc
+        if upto > 1:
+            Fg = self.mulmat(fc) if self.small else fc[..., self.pj]
+            FD = np.abs(fc) @ self.D1
+            sb, rb = FD[..., -1], F.rad
+            Wb = FD[..., :-1] @ self.trunc1.T  # (..., k+2): trunc weights per degree of x, last entry 0
+            Wb[..., -1] = self.g_mul * sb + rb
+            Vb = Wb @ self.D1.T  # (..., N), non-negative
+            x = fc
+            for j in range(1, upto):
+                if self.small:
+                    x = (x[..., None, :] @ Fg)[..., 0, :]
+                else:
+                    x = np.add.reduceat(x[..., self.pi] * Fg, self.starts, axis=-1)
+                P[..., j, :] = x
+        aP = np.abs(P)
+        S = _sum(aP, -1)
+        pr = np.empty(shape + (upto,))
+        pr[..., 0] = F.rad
+        if upto > 1:
+            T = _sum(aP[..., :-1, :] * Vb[..., None, :], -1)  # (..., upto - 1)
+            sbrb = sb + rb
+            for j in range(1, upto):
+                pr[..., j] = T[..., j - 1] + pr[..., j - 1] * sbrb
+            pr[..., 1:] = self.up(pr[..., 1:])
+        if cache is not None:
+            cache["table"] = (P, pr, S)
+        return P, pr, S
+
+    def powers(self, F: TM, upto: int, cache: dict | None = None) -> list[TM]:
+        """[F, F^2, ..., F^upto] as TMs (see :meth:`power_table`)."""
+        P, pr, _ = self.power_table(F, upto, cache)
+        return [TM(P[..., j, :], pr[..., j]) for j in range(upto)]
 
     def _series(self, F: TM, mid: np.ndarray, rad: np.ndarray, lagrange: np.ndarray,
-                cache: list[TM] | None = None) -> TM:
+                cache: dict | None = None) -> TM:
         """sum_j (mid_j +- rad_j) F^j for j = 0..k plus a remainder radius ``lagrange``.
 
         ``mid``/``rad`` have shape (..., k+1); F has no constant term, so neither has any F^j and the
         constant mid_0 is added exactly."""
         k = mid.shape[-1] - 1
-        pw = self.powers(F, k, cache)
-        shape = F.rad.shape
-        P = np.empty(shape + (k, self.N))  # (..., k, N)
-        pr = np.empty(shape + (k,))
-        for i in range(k):
-            P[..., i, :] = pw[i].coef
-            pr[..., i] = pw[i].rad
+        P, pr, S = self.power_table(F, k, cache)
         m1, r1 = mid[..., 1:], rad[..., 1:]
         coef = (m1[..., None, :] @ P)[..., 0, :]
         coef[..., 0] = mid[..., 0]
-        S = _sum(np.abs(P), -1)  # (..., k)
         am = np.abs(m1)
-        tot = _sum(am * pr + r1 * (S + pr), -1) + rad[..., 0]
-        err = gamma(k + 1) * _sum(am * S, -1)
-        return TM(coef, self.up(tot + err + lagrange))
+        # sum_j |m_j| r_j + rho_j (S_j + r_j), the dot product's rounding gamma_{k+1} sum_j |m_j| S_j
+        tot = _sum(am * (pr + gamma(k + 1) * S) + r1 * (S + pr), -1) + rad[..., 0]
+        return TM(coef, self.up(tot + lagrange))
 
     def split_const(self, t: TM) -> tuple[np.ndarray, TM]:
         c0 = t.coef[..., 0].copy()
@@ -305,7 +362,7 @@ class Basis:
         """The expansion order j <= k at which the next term ~ q^(j+1) * scale drops below SERIES_TOL
         (any order is sound: its own Lagrange remainder is added; this only saves products)."""
         qmax = float(q.max()) if np.size(q) else 0.0
-        smax = float(np.max(scale)) if np.ndim(scale) else float(scale)
+        smax = float(scale) if isinstance(scale, (int, float)) else float(np.max(scale))
         if not (qmax < 1.0) or not (smax > 0):
             return self.k
         if qmax == 0.0:
@@ -322,24 +379,25 @@ class Basis:
         cache = {} if cache is None else cache
         if "F" not in cache:
             c0, F = self.split_const(t)
-            fmag = self.up(_sum(np.abs(F.coef), -1) + F.rad)  # >= |F| on the domain
+            fmag = self.dev_mag(F)  # >= |F| on the domain
             s, c = np.sin(c0), np.cos(c0)
-            es, ec = np.abs(s) * _REL + _TINY, np.abs(c) * _REL + _TINY
-            big = ~(np.abs(c0) <= _TRIG_MAX)  # do not trust argument reduction there: use [-1, 1]
-            if big.any():
-                s, c = np.where(big, 0.0, s), np.where(big, 0.0, c)
-                es, ec = np.where(big, 1.0, es), np.where(big, 1.0, ec)
-            cache.update(F=F, fmag=fmag, k=self._order(fmag), powers=[], sc=(s, c, es, ec))
+            sc = np.empty(c0.shape + (4,))
+            sc[..., 0] = s
+            sc[..., 1] = c
+            np.negative(sc[..., :2], out=sc[..., 2:])
+            esc = np.abs(sc[..., :2]) * _REL + _TINY
+            if c0.size and not np.abs(c0).max() <= _TRIG_MAX:  # also NaN
+                big = ~(np.abs(c0) <= _TRIG_MAX)  # do not trust argument reduction there: use [-1, 1]
+                sc = np.where(big[..., None], 0.0, sc)
+                esc = np.where(big[..., None], 1.0, esc)
+            k = self._order(fmag)
+            cache.update(F=F, fmag=fmag, k=k, powers={}, sc=sc, esc=esc, small=bool(fmag.size == 0 or fmag.max() < 0.25))
         F, fmag, k = cache["F"], cache["fmag"], cache["k"]
-        s, c, es, ec = cache["sc"]
-        base = np.empty(s.shape + (k + 1,))
-        err = np.empty(s.shape + (k + 1,))
-        for i in range(k + 1):  # derivative i of sin (of cos: i + 1) at c0, cycling sin, cos, -sin, -cos
-            j = (i + (0 if which == "sin" else 1)) % 4
-            base[..., i] = (s, c, -s, -c)[j]
-            err[..., i] = (es, ec)[j % 2]
-        mid, rad = self._fact_coeffs(base, err, k)
-        if float(np.max(fmag)) < 0.25:
+        shift = 0 if which == "sin" else 1
+        # derivative i of sin (of cos: i + 1) at c0, cycling sin, cos, -sin, -cos
+        idx = self._cycle[shift][: k + 1]
+        mid, rad = self._fact_coeffs(cache["sc"][..., idx], cache["esc"][..., idx % 2], k)
+        if cache["small"]:
             dk1 = 1.0  # |sin^(j)| <= 1; the refinement below only pays off for wide arguments
         else:
             rng = self.range(t)
@@ -356,7 +414,7 @@ class Basis:
 
     def exp(self, t: TM, cache: dict | None = None) -> TM:
         c0, F = self.split_const(t)
-        fmag = self.up(_sum(np.abs(F.coef), -1) + F.rad)  # >= |F| on the domain
+        fmag = self.dev_mag(F)  # >= |F| on the domain
         k = self._order(fmag)
         e = np.exp(c0)
         ee = np.abs(e) * _REL + _TINY
@@ -364,7 +422,7 @@ class Basis:
         mid, rad = self._fact_coeffs(base, np.repeat(ee[..., None], k + 1, axis=-1), k)
         dk1 = self.range(t).exp().mag()
         lag = self._lagrange(dk1, fmag, k)
-        return self._series(F, mid, rad, lag, None if cache is None else cache.setdefault("exp_powers", []))
+        return self._series(F, mid, rad, lag, None if cache is None else cache.setdefault("exp_powers", {}))
 
     def reciprocal(self, t: TM) -> tuple[TM, np.ndarray]:
         """1/t and a mask of batch elements whose range contains 0 (their result is meaningless)."""
@@ -373,7 +431,7 @@ class Basis:
         c0, F = self.split_const(t)
         c0 = np.where(bad, 1.0, c0)
         F = TM(np.where(bad[..., None], 0.0, F.coef), np.where(bad, 0.0, F.rad))
-        fmag = self.up(_sum(np.abs(F.coef), -1) + F.rad)  # >= |F| on the domain
+        fmag = self.dev_mag(F)  # >= |F| on the domain
         safe_mig = np.where(bad, 1.0, rng.mig())
         dmag = next_up(1.0 / safe_mig)
         k = self._order(fmag * dmag)
@@ -410,7 +468,7 @@ class Basis:
         ta = self.add_const(t, np.where(inside, 0.0, ma), np.where(inside, 0.0, ra))
         wa = next_up(rng.hi - rng.lo) + 2 * ra
         # option b: constant hull of the clipped range
-        cl = Interval(np.clip(rng.lo, low, high), np.clip(rng.hi, low, high))
+        cl = Interval._raw(np.minimum(np.maximum(rng.lo, low), high), np.minimum(np.maximum(rng.hi, low), high))
         wb = cl.hi - cl.lo
         tb = self.const(cl.mid, cl.rad, t.rad.shape)
         use_b = ~inside & (wb <= wa)
