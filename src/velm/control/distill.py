@@ -390,7 +390,6 @@ class _Problem:
         FL = np.where(np.isfinite(np.asarray(res.loss, float)), np.asarray(res.loss, float), np.inf)
         proxy = box_proxy(self.model, K, b, self.init_box, self.low, self.high, self.spec, centres)
         safe = np.flatnonzero(FL == 0.0)
-        rest = np.flatnonzero(FL > 0.0)
         # two rankings taken in turn: flowpipe-safe ones by imitation loss (the best start when it verifies),
         # and all of them by the linear box-sweep score (which predicts the inductive check: a tightly
         # converging flowpipe can still have boxes that wrap, and the flowpipe loss of noisy models is
