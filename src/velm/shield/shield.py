@@ -123,16 +123,18 @@ class Shield:
         start = (time.perf_counter(), time.process_time())
         return self._filter(np.asarray(state, dtype=float), int(t), np.asarray(proposed, dtype=float), start)
 
+    def _in_box(self, k: int, lo: list, hi: list) -> bool:
+        """[lo, hi] inside box B_k (pure Python on lists: cheaper than numpy for one box)."""
+        return all(x >= y for x, y in zip(lo, self._lo_rows[k])) and all(x <= y for x, y in zip(hi, self._hi_rows[k]))
+
     def _lands_in_a_box(self, s: np.ndarray, a: np.ndarray, j: int, likely: int) -> bool:
         """Whether the sound enclosure of T F(s, a) lies in a verified target box B_0..B_{j-1}; box ``likely``
         (the next box of the tube) is tested first, in pure Python."""
         lo, hi = self.enclosure.bounds(s, a)
         if not self._ident:
             lo, hi = interval_matvec_point(self._Tl, lo, hi)
-        if likely < j and self._ok_rows[likely]:
-            blo, bhi = self._lo_rows[likely], self._hi_rows[likely]
-            if all(x >= y for x, y in zip(lo, blo)) and all(x <= y for x, y in zip(hi, bhi)):
-                return True
+        if likely < j and self._ok_rows[likely] and self._in_box(likely, lo, hi):
+            return True
         lo, hi = np.array(lo), np.array(hi)
         fits = ((lo >= self.box_lo[:j]) & (hi <= self.box_hi[:j])).all(axis=1) & self.target_ok[:j]
         return bool(fits.any())
@@ -154,8 +156,7 @@ class Shield:
             z = self._T @ s
             sl = s.tolist()
             zlo, zhi = interval_matvec_point(self._Tl, sl, sl)
-        blo, bhi = self._lo_rows[i_max], self._hi_rows[i_max]
-        if all(x >= y for x, y in zip(zlo, blo)) and all(x <= y for x, y in zip(zhi, bhi)):
+        if self._in_box(i_max, zlo, zhi):
             i, found = i_max, True     # the largest admissible index: no other box can be better
         else:
             inside = ((np.array(zlo) >= self.box_lo[:i_max + 1])
