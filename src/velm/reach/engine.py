@@ -33,6 +33,7 @@ import sympy
 
 from velm.errors import ReachError
 from velm.interval import Interval, eval_sympy, next_down, next_up
+from velm.reach import jit
 from velm.reach.program import Program, compile_program, run_interval, run_tm, run_tm_stacked
 from velm.reach.tm import TM, U, Basis, basis, gamma
 
@@ -198,7 +199,7 @@ def _inside(R: Interval, Ub: Interval, region: tuple, m: int) -> bool:
 
 
 def _eval_jacobian(cm: "CompiledModel", R: Interval, Ub: Interval, low, high, Jlo, Jhi, pad: float,
-                   shift_R=None, shift_U=None):
+                   shift_R=None, shift_U=None, use_jit: bool = False):
     """Fill the dynamic entries of Jlo/Jhi with interval derivatives over R x Ub padded by ``pad`` times its
     width and stretched by ``shift`` = (lo, hi) moves (the expected drift and growth of the sets over the next
     steps), so that later
@@ -223,6 +224,14 @@ def _eval_jacobian(cm: "CompiledModel", R: Interval, Ub: Interval, low, high, Jl
     for attempt in (0, 1):
         Rp = padded(R, shift_R) if attempt == 0 and pad > 0 else R
         Up = padded(Ub, shift_U, low, high) if attempt == 0 and pad > 0 and m else Ub
+        if use_jit:  # the same interval program, compiled (velm.reach.jit.run_interval_program)
+            rows, cols = _jac_index(cm)
+            xlo = np.concatenate([Rp.lo, Up.lo], axis=1) if m else np.ascontiguousarray(Rp.lo)
+            xhi = np.concatenate([Rp.hi, Up.hi], axis=1) if m else np.ascontiguousarray(Rp.hi)
+            jbad = jit.run_interval_program(*jit.encode_program(cm.jac), xlo, xhi, rows, cols, Jlo, Jhi)
+            if _any(jbad) and attempt == 0 and pad > 0:
+                continue
+            return (Rp.lo, Rp.hi, Up.lo, Up.hi), jbad
         ins = [Rp[:, i] for i in range(n)] + [Up[:, j] for j in range(m)]
         jvals, jbad = run_interval(cm.jac, ins)
         if jbad.any() and attempt == 0 and pad > 0:
@@ -232,6 +241,15 @@ def _eval_jacobian(cm: "CompiledModel", R: Interval, Ub: Interval, low, high, Jl
             Jhi[:, i, j] = iv.hi
         return (Rp.lo, Rp.hi, Up.lo, Up.hi), jbad
     raise AssertionError("unreachable")
+
+
+def _jac_index(cm: "CompiledModel") -> tuple[np.ndarray, np.ndarray]:
+    hit = getattr(cm, "_jac_index", None)
+    if hit is None:
+        hit = (np.array([i for i, _ in cm.jac_entries], dtype=np.int64),
+               np.array([j for _, j in cm.jac_entries], dtype=np.int64))
+        cm._jac_index = hit
+    return hit
 
 
 #: the Jacobian lookahead stretches each side of the region by at most this fraction of its width, which
@@ -350,6 +368,14 @@ def _reach_batch(model, K, b, low, high, init_boxes, horizon, *, spec, order, cu
                                                 for i in lin_idx))
         ar_any = bool(np.any(Ar))
     poly_progs = [_compile_atom(atoms[i].expr, sym_state) for i in poly_idx]
+    use_jit = jit.enabled()
+    if use_jit:
+        enc = jit.encode_program(cm.f)
+        tabs = jit.basis_tables(Bs)
+        Ar_j = np.ascontiguousarray(Ar, dtype=float) if lin_idx else np.zeros((0, n))
+        c_hi_j = np.ascontiguousarray(c_hi, dtype=float) if lin_idx else np.zeros(0)
+        ar_any = bool(lin_idx) and ar_any
+        eps_vec = np.ascontiguousarray(np.broadcast_to(eps, (n,)), dtype=float)
     atom_upper = np.full((Bn, horizon + 1, len(atoms)), np.inf) if atoms else None
 
     # ---- initial state: x = c + r z
@@ -385,8 +411,17 @@ def _reach_batch(model, K, b, low, high, init_boxes, horizon, *, spec, order, cu
         a_, b_ = kidx[1:], kidx[:-1]
         same[1:] = (a_ == b_) | (np.all(K[:, a_] == K[:, b_], axis=(0, 2, 3)) & np.all(b[:, a_] == b[:, b_], axis=(0, 2)))
 
+    if use_jit:  # all steps' rows, |rows| and offsets at once, each step's slice contiguous for the kernels
+        Kst = np.moveaxis(K[:, kidx], 1, 0)  # (steps, B, m, n)
+        M_steps = np.ascontiguousarray(Kst if not n_lin else np.concatenate(
+            [np.broadcast_to(Am, (len(kidx), Bn, n_lin, n)), Kst], axis=2))
+        aM_steps = np.abs(M_steps)
+        b_steps = np.ascontiguousarray(np.moveaxis(b[:, kidx], 1, 0))  # (steps, B, m)
+
     def rows_matrix(t: int) -> np.ndarray:
         """(B, n_lin + m, n): the linear atoms' coefficients over the controller gains of step t."""
+        if use_jit:
+            return M_steps[t]
         Kt = K[:, kidx[min(t, len(kidx) - 1)]]
         if not n_lin:
             return Kt
@@ -397,9 +432,9 @@ def _reach_batch(model, K, b, low, high, init_boxes, horizon, *, spec, order, cu
             for i in range(Bn):
                 tms[i].append(StepTM(p[i].copy(), g[i].copy(), Bs.exponents, center[i], scale[i]))
 
-    def observe(t: int, p: np.ndarray, G: np.ndarray, used: int, g: np.ndarray, M: np.ndarray, aM: np.ndarray,
-                box: tuple | None):
-        """Range and box of the set p + G e, the atom bounds of step t and the controller's TM for step t.
+    def observe_np(t: int, p: np.ndarray, G: np.ndarray, used: int, g: np.ndarray, M: np.ndarray, aM: np.ndarray,
+                   box: tuple | None):
+        """Range and box of the set p + G e, the linear atoms' bounds and the controller's TM for step t.
 
         One product ``M p`` gives the linear atoms ``a_m . p`` and ``K_t p``; one ``poly_bounds3`` bounds them
         together with p; one ``M G`` gives the atoms' and the controller's share of the symbolic part."""
@@ -424,16 +459,56 @@ def _reach_batch(model, K, b, low, high, init_boxes, horizon, *, spec, order, cu
         else:
             b3 = Bs.poly_bounds3(p)
         prange = Bs.range_from(p[:, :, 0], b3[:, :n], zero_rad)
-        lo = next_down(prange.lo - g)
-        hi = next_up(prange.hi + g)
-        if box is not None:
-            lo, hi = box
+        R = Interval._raw(next_down(prange.lo - g), next_up(prange.hi + g))
+        lo, hi = (R.lo, R.hi) if box is None else box
+        big = ~(np.maximum(-lo, hi).max(axis=1) <= divergence)
         if n_lin:
             tot = bz[:, :n_lin, 1] + e2[:, :n_lin, 0] + e2[:, :n_lin, 1]
             tot = tot + MG[:, :n_lin] if used else tot
             if ar_any:  # inexact atom coefficients: |(a - a_m) s| <= a_r |s|
                 tot = tot + np.maximum(np.abs(lo), np.abs(hi)) @ Ar.T
             vals = next_up(next_up(Z[:, :n_lin, 0] + Bs.up(tot)) + c_hi)
+        else:
+            vals = None
+        ctl = None
+        if m and t < horizon:
+            bt = b[:, kidx[t]]
+            vc = Z[:, n_lin:].copy()
+            vc[:, :, 0] += bt
+            c0 = vc[:, :, 0]
+            vrad = Bs.up(e2[:, n_lin:, 0] + U * np.abs(c0))
+            bv = bz[:, n_lin:]
+            # the controller over the whole set: K (p + G e) + b, |K G e| <= sum |fl(K G)| + gn |K| g
+            kg = e2[:, n_lin:, 1] + MG[:, n_lin:] if used else e2[:, n_lin:, 1]
+            V = Bs.range_from(c0, bv, vrad + kg)  # contains the range of v = K p + b (vrad alone)
+            Ub = Interval._raw(np.minimum(np.maximum(V.lo, low), high), np.minimum(np.maximum(V.hi, low), high))
+            inside = (V.lo >= low) & (V.hi <= high)
+            all_inside = bool(_all(inside))
+            code = None if all_inside else (inside.astype(np.int8) + 2 * ((V.hi <= low) | (V.lo >= high)))
+            ctl = (TM(vc, vrad), bv, V, Ub, inside, code, all_inside)
+        return R, lo, hi, big, vals, ctl
+
+    def observe_jit(t: int, p: np.ndarray, G: np.ndarray, used: int, g: np.ndarray, M: np.ndarray, aM: np.ndarray,
+                    box: tuple | None):
+        """``observe_np`` in one compiled kernel (velm.reach.jit.observe)."""
+        has_ctl = bool(m and t < horizon)
+        bt = b_steps[min(t, len(kidx) - 1)] if m else zero_ur
+        box_lo, box_hi = (np.ascontiguousarray(box[0], dtype=float), np.ascontiguousarray(box[1], dtype=float)) \
+            if box is not None else (zero_rad, zero_rad)
+        Rlo, Rhi, lo, hi, big, vals, vc, vrad, Vlo, Vhi, bv, Ulo, Uhi, inside, code, all_inside = jit.observe(
+            p, G, used, g, M, aM, n_lin, gn, Ar_j, ar_any, c_hi_j, bt, has_ctl, box_lo, box_hi, box is not None,
+            low_c, high_c, float(divergence), tabs[4], tabs[8], tabs[9])
+        ctl = None
+        if has_ctl:
+            ctl = (TM(vc, vrad), bv, Interval._raw(Vlo, Vhi), Interval._raw(Ulo, Uhi), inside,
+                   None if all_inside else code, all_inside)
+        return Interval._raw(Rlo, Rhi), lo, hi, big, (vals if n_lin else None), ctl
+
+    def observe(t: int, p: np.ndarray, G: np.ndarray, used: int, g: np.ndarray, M: np.ndarray, aM: np.ndarray,
+                box: tuple | None):
+        """The box R of the set p + G e (lo, hi: ``box`` where given), the divergence mask, the atom bounds of
+        step t (into ``atom_upper``) and the controller's TM for step t with its saturation pattern."""
+        R, lo, hi, big, vals, ctl = (observe_jit if use_jit else observe_np)(t, p, G, used, g, M, aM, box)
         if atoms:
             if poly_idx:
                 allv = np.full((Bn, len(atoms)), np.inf)
@@ -447,31 +522,24 @@ def _reach_batch(model, K, b, low, high, init_boxes, horizon, *, spec, order, cu
             if not _all(alive):
                 vals = np.where(alive[:, None], vals, np.inf)
             atom_upper[:, t] = vals
-        ctl = None
-        if m and t < horizon:
-            bt = b[:, kidx[t]]
-            vc = Z[:, n_lin:].copy()
-            vc[:, :, 0] += bt
-            c0 = vc[:, :, 0]
-            vrad = Bs.up(e2[:, n_lin:, 0] + U * np.abs(c0))
-            bv = bz[:, n_lin:]
-            # the controller over the whole set: K (p + G e) + b, |K G e| <= sum |fl(K G)| + gn |K| g
-            kg = e2[:, n_lin:, 1] + MG[:, n_lin:] if used else e2[:, n_lin:, 1]
-            V = Bs.range_from(c0, bv, vrad + kg)  # contains the range of v = K p + b (vrad alone)
-            ctl = (TM(vc, vrad), bv, V)
-        return prange, lo, hi, ctl
+        return R, lo, hi, big, ctl
 
     Jlo = np.broadcast_to(cm.const_jac_lo, (Bn, n, n + m)).copy()  # dynamic entries overwritten each step
     Jhi = np.broadcast_to(cm.const_jac_hi, (Bn, n, n + m)).copy()
     zero_rad = np.zeros((Bn, n))
+    zero_u, zero_ur = np.zeros((Bn, 0, N)), np.zeros((Bn, 0))
+    zero_code = np.zeros((Bn, m), dtype=np.int8)
+    low_c, high_c = np.ascontiguousarray(low, dtype=float), np.ascontiguousarray(high, dtype=float)
+    clip_lo_c = np.ascontiguousarray(clip_lo, dtype=float) if state_clip is not None else zero_rad[0]
+    clip_hi_c = np.ascontiguousarray(clip_hi, dtype=float) if state_clip is not None else zero_rad[0]
     jac_region = None
     n_jac = 0
     jac_version = 0
     phi_key = phi_code = None
     R_prev = U_prev = None
     M = rows_matrix(0)
-    aM = np.abs(M)
-    prange, _, _, ctl = observe(0, p, G, 0, g, M, aM, (boxes0[..., 0], boxes0[..., 1]))
+    aM = aM_steps[0] if use_jit else np.abs(M)
+    R, _, _, _, ctl = observe(0, p, G, 0, g, M, aM, (boxes0[..., 0], boxes0[..., 1]))
     keep(p, g)
 
     for t in range(horizon):
@@ -479,32 +547,32 @@ def _reach_batch(model, K, b, low, high, init_boxes, horizon, *, spec, order, cu
         Kt = K[:, kt]
         # -------- controller on the polynomial part: v = K p + b, u = clip(v)
         if m:
-            v, bv, V = ctl
-            if _all((V.lo >= low) & (V.hi <= high)):  # then also the range of v is inside
+            v, bv, V, Ub, inside, code, all_inside = ctl
+            if all_inside:  # then also the range of v is inside
                 u = v
             else:
                 u = Bs.clip(v, low, high, rng=Bs.range_from(v.coef[:, :, 0], bv, v.rad))
-            ic = np.concatenate([p, u.coef], axis=1)
-            ir = np.concatenate([zero_rad, u.rad], axis=1)
+        # -------- f on the polynomial part, then the cutoff (with ``rescale`` Flow*'s x = c0 + S r: the
+        # cutoff applies to the coefficients of r = (x - c0) / S)
+        if use_jit:
+            uc, ur = (np.ascontiguousarray(u.coef), np.ascontiguousarray(u.rad)) if m else (zero_u, zero_ur)
+            qc, qr, bad, qlo, qhi = jit.run_program(*enc, p, zero_rad, uc, ur, *tabs, float(cutoff), bool(rescale))
         else:
-            ic, ir = p, zero_rad
-        # -------- f on the polynomial part
-        qc, qr, bad = run_tm_stacked(cm.f, Bs, ic, ir)
-        if rescale:  # Flow*'s x = c0 + S r: the cutoff applies to the coefficients of r = (x - c0) / S
-            bq = Bs.poly_bounds3(qc)
-            thr = cutoff * np.maximum(bq[..., 0], bq[..., 1])
-            qtm = Bs.sweep(TM(qc, qr), thr[..., None])
-        else:
-            qtm = Bs.sweep(TM(qc, qr), cutoff)
-        qc, qr = qtm.coef, qtm.rad
+            if m:
+                ic = np.concatenate([p, u.coef], axis=1)
+                ir = np.concatenate([zero_rad, u.rad], axis=1)
+            else:
+                ic, ir = p, zero_rad
+            qc, qr, bad = run_tm_stacked(cm.f, Bs, ic, ir)
+            if rescale:
+                bq = Bs.poly_bounds3(qc)
+                thr = cutoff * np.maximum(bq[..., 0], bq[..., 1])
+                qtm = Bs.sweep(TM(qc, qr), thr[..., None])
+            else:
+                qtm = Bs.sweep(TM(qc, qr), cutoff)
+            qc, qr = qtm.coef, qtm.rad
         # -------- slopes over the whole step set
-        R = Interval._raw(next_down(prange.lo - g), next_up(prange.hi + g))
-        if m:
-            Ub = Interval._raw(np.minimum(np.maximum(V.lo, low), high), np.minimum(np.maximum(V.hi, low), high))
-            inside = (V.lo >= low) & (V.hi <= high)
-            all_inside = bool(_all(inside))
-            code = None if all_inside else (inside.astype(np.int8) + 2 * ((V.hi <= low) | (V.lo >= high)))
-        else:
+        if not m:
             Ub, all_inside, code = Interval._raw(np.zeros((Bn, 0)), np.zeros((Bn, 0))), True, None
         if cm.jac is not None:
             # interval Jacobians over a padded region, reused while the step sets stay inside it
@@ -514,13 +582,17 @@ def _reach_batch(model, K, b, low, high, init_boxes, horizon, *, spec, order, cu
                     sR = _stretch(R, R_prev, jac_lookahead, JAC_STRETCH_MAX)
                     if m:
                         sU = _stretch(Ub, U_prev, jac_lookahead, JAC_STRETCH_MAX)
-                jac_region, jbad = _eval_jacobian(cm, R, Ub, low, high, Jlo, Jhi, jac_pad, sR, sU)
+                jac_region, jbad = _eval_jacobian(cm, R, Ub, low, high, Jlo, Jhi, jac_pad, sR, sU, use_jit)
                 bad = bad | jbad
                 jac_version += 1
                 n_jac += 1
             R_prev, U_prev = R, Ub
         key = (jac_version, kt if t == 0 or not same[t] else phi_key[1], all_inside)
-        if phi_key is None or key != phi_key or (code is not None and not np.array_equal(code, phi_code)):
+        refresh = phi_key is None or key != phi_key or (code is not None and not np.array_equal(code, phi_code))
+        if refresh and use_jit:
+            Phi, JrP, phi_bad = jit.phi_update(Jlo, Jhi, np.ascontiguousarray(Kt), zero_code if code is None else code,
+                                               all_inside, n, gm, gn, tabs[8], tabs[9])
+        elif refresh:
             Jm_all = Jlo * 0.5 + Jhi * 0.5
             Jr_all = np.nextafter(np.maximum(Jhi - Jm_all, Jm_all - Jlo), np.inf)
             Jxm, Jxr = Jm_all[:, :, :n], Jr_all[:, :, :n]
@@ -545,27 +617,34 @@ def _reach_batch(model, K, b, low, high, init_boxes, horizon, *, spec, order, cu
             # r gets Jr g (the slopes' radius) and gn |Phi| g (rounding of Phi G): one matrix
             JrP = Bs.up(Jr + gn * np.abs(Phi))
             phi_bad = ~np.isfinite(_sum(Phi.reshape(Bn, -1), 1) + _sum(JrP.reshape(Bn, -1), 1))
+        if refresh:
             phi_key, phi_code = key, code
         # -------- symbolic remainder update
         w = t % Q
         used = min(t + 1, Q) * n
         ws = slice(w * n, (w + 1) * n)
         Gn = G_other
-        if t:
-            prev = min(t, Q) * n
-            np.matmul(Phi, G[:, :, :prev], out=Gn[:, :, :prev])
-        rnew = qr + _matvec_up(JrP, g, Bs) + eps
-        if t >= Q:  # the oldest block is boxed into the new one
-            rnew = rnew + _sum(np.abs(Gn[:, :, ws]), -1)
-        rnew = Bs.up(rnew)
-        Gn[:, :, ws] = 0.0
-        Gn[:, diag, w * n + diag] = rnew
-        gnew = Bs.up(_sum(np.abs(Gn[:, :, :used]), -1))
+        if use_jit:
+            gnew, leave = jit.remainder_update(Phi, JrP, G, Gn, t, Q, qr, g, eps_vec, qlo, qhi, clip_lo_c, clip_hi_c,
+                                               state_clip is not None, tabs[8], tabs[9])
+        else:
+            if t:
+                prev = min(t, Q) * n
+                np.matmul(Phi, G[:, :, :prev], out=Gn[:, :, :prev])
+            rnew = qr + _matvec_up(JrP, g, Bs) + eps
+            if t >= Q:  # the oldest block is boxed into the new one
+                rnew = rnew + _sum(np.abs(Gn[:, :, ws]), -1)
+            rnew = Bs.up(rnew)
+            Gn[:, :, ws] = 0.0
+            Gn[:, diag, w * n + diag] = rnew
+            gnew = Bs.up(_sum(np.abs(Gn[:, :, :used]), -1))
         # -------- state clip
         if state_clip is not None:
-            qrange = Bs.range(TM(qc, np.zeros((Bn, n))))
-            leave = np.any((next_down(qrange.lo - gnew) < clip_lo) | (next_up(qrange.hi + gnew) > clip_hi), axis=1)
-            if leave.any():
+            if not use_jit:
+                qrange = Bs.range(TM(qc, np.zeros((Bn, n))))
+                leave = np.any((next_down(qrange.lo - gnew) < clip_lo) | (next_up(qrange.hi + gnew) > clip_hi),
+                               axis=1)
+            if _any(leave):
                 ct = Bs.clip(TM(qc, gnew), clip_lo, clip_hi)
                 qc = np.where(leave[:, None, None], ct.coef, qc)
                 li = np.nonzero(leave)[0]
@@ -577,10 +656,9 @@ def _reach_batch(model, K, b, low, high, init_boxes, horizon, *, spec, order, cu
         # -------- box, atoms, next controller; status
         if t + 1 < horizon and not same[t + 1]:
             M = rows_matrix(t + 1)
-            aM = np.abs(M)
-        prange, lo, hi, ctl = observe(t + 1, p, G, used, g, M, aM, None)
-        # NaN, inf or beyond ``divergence`` (lo <= hi, so max(|lo|, |hi|) = max(-lo, hi))
-        big = ~(np.maximum(-lo, hi).max(axis=1) <= divergence)
+            aM = aM_steps[t + 1] if use_jit else np.abs(M)
+        # big: NaN, inf or beyond ``divergence`` (lo <= hi, so max(|lo|, |hi|) = max(-lo, hi))
+        R, lo, hi, big, ctl = observe(t + 1, p, G, used, g, M, aM, None)
         newly = alive & (bad | big | phi_bad)
         if _any(newly):
             for i in np.nonzero(newly)[0]:
@@ -594,7 +672,7 @@ def _reach_batch(model, K, b, low, high, init_boxes, horizon, *, spec, order, cu
             g = np.where(dead[:, None], 0.0, g)
             lo = np.where(dead[:, None], -np.inf, lo)
             hi = np.where(dead[:, None], np.inf, hi)
-            prange, _, _, ctl = observe(t + 1, p, G, used, g, M, aM, (lo, hi))
+            R, _, _, _, ctl = observe(t + 1, p, G, used, g, M, aM, (lo, hi))
         out[:, t + 1, :, 0] = lo
         out[:, t + 1, :, 1] = hi
         keep(p, g)
