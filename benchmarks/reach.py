@@ -23,9 +23,11 @@ def main() -> None:
     ap.add_argument("--points", type=int, default=10_000, help="Monte-Carlo initial points")
     ap.add_argument("--eps", type=float, default=0.0, help="model error (0: the true dynamics only)")
     ap.add_argument("--plain", action="store_true", help="plain text instead of Markdown")
+    ap.add_argument("--fallback", action="store_true", help="also time the numpy code (VELM_JIT=0), interleaved")
     args = ap.parse_args()
     load0 = os.getloadavg()[0]
-    rows = bench_rows(args.names, args.orders, repeats=args.repeats, mc_points=args.points, eps=args.eps)
+    rows = bench_rows(args.names, args.orders, repeats=args.repeats, mc_points=args.points, eps=args.eps,
+                      fallback=args.fallback)
     print(format_table(rows, markdown=not args.plain))
     print(f"\n1-minute load average before/after: {load0:.1f} / {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
 

@@ -245,13 +245,14 @@ def bench_reach(
     orders: str = typer.Option("3,4,5", help="Taylor-model orders, comma-separated."),
     repeats: int = typer.Option(3, help="Timing repeats (the median is reported)."),
     mc_points: int = typer.Option(10_000, help="Monte-Carlo initial points for the hull."),
+    fallback: bool = typer.Option(False, help="Also time the numpy code (VELM_JIT=0), interleaved, for the ratio."),
 ) -> None:
     """Reachability: ms per call, ms per controller in a batch of 21, enclosure / Monte-Carlo hull widths."""
     from velm.reach.bench import bench_rows, format_table
 
     try:
         ks = [int(k) for k in orders.split(",") if k.strip()]
-        rows = bench_rows(benchmarks or None, ks, repeats=repeats, mc_points=mc_points)
+        rows = bench_rows(benchmarks or None, ks, repeats=repeats, mc_points=mc_points, fallback=fallback)
     except (VelmError, ValueError) as exc:
         _fail(exc)
     console.print(format_table(rows), markup=False)

@@ -3,11 +3,15 @@
 ``bench_rows()`` returns one row per (benchmark, order): milliseconds per unbatched call, per controller in
 a batch of 21 perturbed controllers, and the enclosure / Monte-Carlo-hull width ratio (largest over the
 state dimensions with a non-zero hull) at 25 %, 50 % and 100 % of the horizon. ``format_table`` renders them.
-Timings are medians of wall-clock repeats; set OMP_NUM_THREADS=1 and run on an idle machine.
+Timings are medians of wall-clock repeats; set OMP_NUM_THREADS=1 and run on an idle machine. With
+``fallback=True`` the batch is also timed with the numpy code (``VELM_JIT=0``), interleaved with the compiled
+kernels in the same loop, so that the ratio of the two is measured side by side on a machine whose speed
+drifts. ``TARGET_MS`` holds the speed targets of issue 3 (1/20 of the paper artifact's C++ verifier).
 """
 
 from __future__ import annotations
 
+import os
 import time
 from typing import Iterable, Sequence
 
@@ -16,7 +20,10 @@ import numpy as np
 from velm.reach.cases import benchmark_case, sample_initial, simulate
 from velm.reach.engine import reach, reach_batch
 
-__all__ = ["bench_rows", "format_table"]
+__all__ = ["bench_rows", "format_table", "TARGET_MS"]
+
+#: ms per controller in a batch of 21: the C++ verifier's time per call on these cases, divided by 20
+TARGET_MS = {"pendulum": 45 / 20, "acc": 200 / 20, "obstacle": 250 / 20, "cartpole": 500 / 20, "lalo": 1200 / 20}
 
 
 def _ratio(boxes: np.ndarray, traj: np.ndarray, t: int) -> float:
@@ -37,6 +44,7 @@ def bench_rows(
     mc_points: int = 10_000,
     eps: float = 0.0,
     seed: int = 0,
+    fallback: bool = False,
 ) -> list[dict]:
     """Measure every (benchmark, order); see the module docstring for the columns."""
     from velm.benchmarks import names as all_names
@@ -55,20 +63,34 @@ def bench_rows(
         for k in orders:
             opts = dict(spec=case.spec, order=k, state_clip=case.state_clip)
             single = []
-            res = None
+            res = reach(case.model, ctrl, case.init_box, H, **opts)  # warm-up (loads the compiled kernels)
             for _ in range(repeats):
                 t0 = time.perf_counter()
                 res = reach(case.model, ctrl, case.init_box, H, **opts)
                 single.append(time.perf_counter() - t0)
-            batched = []
+            batched, numpy_batched = [], []
             for _ in range(repeats):
                 t0 = time.perf_counter()
                 bres = reach_batch(case.model, Ks, bs, ctrl.low, ctrl.high, case.init_box, H, **opts)
                 batched.append(time.perf_counter() - t0)
+                if fallback:
+                    before = os.environ.get("VELM_JIT")
+                    os.environ["VELM_JIT"] = "0"
+                    try:
+                        t0 = time.perf_counter()
+                        reach_batch(case.model, Ks, bs, ctrl.low, ctrl.high, case.init_box, H, **opts)
+                        numpy_batched.append(time.perf_counter() - t0)
+                    finally:
+                        if before is None:
+                            del os.environ["VELM_JIT"]
+                        else:
+                            os.environ["VELM_JIT"] = before
             rows.append({
                 "benchmark": name, "order": k, "horizon": H, "status": res.status,
                 "ms_single": 1e3 * float(np.median(single)),
                 "ms_per_controller_batch": 1e3 * float(np.median(batched)) / batch,
+                "ms_per_controller_numpy": 1e3 * float(np.median(numpy_batched)) / batch if fallback else float("nan"),
+                "target_ms": TARGET_MS.get(name, float("nan")),
                 "ratio_25": _ratio(res.boxes, traj, max(1, H // 4)),
                 "ratio_50": _ratio(res.boxes, traj, max(1, H // 2)),
                 "ratio_100": _ratio(res.boxes, traj, H),
@@ -80,16 +102,26 @@ def bench_rows(
 
 def format_table(rows: list[dict], markdown: bool = True) -> str:
     """The rows as a Markdown (or plain) table."""
-    head = ["benchmark", "k", "H", "status", "ms/call", "ms/ctrl (B=21)", "ratio 25%", "ratio 50%", "ratio 100%"]
+    head = ["benchmark", "k", "H", "status", "ms/call", "ms/ctrl (B=21)", "target", "ratio 25%", "ratio 50%",
+            "ratio 100%"]
+    numpy_col = any(r.get("ms_per_controller_numpy", float("nan")) == r.get("ms_per_controller_numpy") for r in rows)
+    if numpy_col:
+        head[6:6] = ["numpy ms/ctrl", "speed-up"]
     lines = []
 
-    def fmt(x: float) -> str:
-        return "n/a" if x != x else f"{x:.4f}"
+    def fmt(x: float, spec: str = ".4f") -> str:
+        return "n/a" if x != x else format(x, spec)
 
     for r in rows:
-        lines.append([r["benchmark"], str(r["order"]), str(r["horizon"]), r["status"], f"{r['ms_single']:.1f}",
-                      f"{r['ms_per_controller_batch']:.2f}", fmt(r["ratio_25"]), fmt(r["ratio_50"]),
-                      fmt(r["ratio_100"])])
+        tgt = r.get("target_ms", float("nan"))
+        line = [r["benchmark"], str(r["order"]), str(r["horizon"]), r["status"], f"{r['ms_single']:.1f}",
+                f"{r['ms_per_controller_batch']:.2f}",
+                "-" if tgt != tgt else f"{tgt:.2f} ({'met' if r['ms_per_controller_batch'] <= tgt else 'MISSED'})",
+                fmt(r["ratio_25"]), fmt(r["ratio_50"]), fmt(r["ratio_100"])]
+        if numpy_col:
+            npy = r.get("ms_per_controller_numpy", float("nan"))
+            line[6:6] = [fmt(npy, ".2f"), fmt(npy / r["ms_per_controller_batch"], ".2f")]
+        lines.append(line)
     if markdown:
         out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         out += ["| " + " | ".join(line) + " |" for line in lines]
