@@ -31,6 +31,7 @@ import os
 import numpy as np
 
 from velm.interval import _REL, _TINY, _TRIG_MAX
+from velm.reach.program import Program, _head_tables
 from velm.reach.tm import SERIES_TOL, U, Basis
 
 try:  # pragma: no cover - exercised by the import itself
@@ -63,7 +64,7 @@ def enabled() -> bool:
 
 
 # ------------------------------------------------------------------------------------------- encoding
-def encode_program(prog) -> tuple:
+def encode_program(prog: Program) -> tuple:
     """Flat arrays of a program (cached on it): for a ``linear_head`` program the arguments of
     :func:`run_program`, else those of :func:`run_interval_program`. Multi-argument sums and products become chains
     of two-argument ops in the order the numpy executor applies them; sin and cos of the same argument are
@@ -120,11 +121,8 @@ def encode_program(prog) -> tuple:
         prog._jit = enc
         return enc
     rest = np.array([where[r] if r >= 0 else -1 for r in prog.rest], dtype=np.int64)
-    from velm.reach.program import _head_tables
-
     tab = _head_tables(prog)
-    enc = (np.array(codes, dtype=np.int64), np.array(a0, dtype=np.int64), np.array(a1, dtype=np.int64),
-           np.array(ns, dtype=np.int64), np.array(mids, dtype=float), np.array(rads, dtype=float), partner,
+    enc = base + (np.array(mids, dtype=float), np.array(rads, dtype=float), partner,
            np.ascontiguousarray(prog.lin_mid, dtype=float), np.ascontiguousarray(tab["A_sum"], dtype=float),
            np.ascontiguousarray(tab["A_rad"], dtype=float), np.ascontiguousarray(prog.const_mid, dtype=float),
            np.ascontiguousarray(prog.const_rad, dtype=float), rest)
