@@ -151,7 +151,11 @@ def bench_shield(names: Sequence[str] | None = None, episodes: int = 100, seed: 
     intervention rate / unsafe steps when the same sets shield a uniformly random pi_NN."""
     import velm.benchmarks as vb
     from velm.control.distill import approximate_card
+    from velm.reach.cases import benchmark_case
+    from velm.reach.engine import reach
     from velm.shield.shield import Shield
+    warm = benchmark_case("pendulum")  # load the compiled reachability kernels before any timing
+    reach(warm.model, warm.controller, warm.init_box, 2, spec=warm.spec)
     rows = []
     for name in names or vb.names():
         if name in VARIANTS:
