@@ -141,8 +141,24 @@ class Coordinates:
         exprs = [sum(Tq[k][l] * fz[l] for l in range(n) if Tq[k][l] != 0) for k in range(n)]
         raw = np.abs(self.T) @ np.asarray(model.eps, dtype=float)
         eps = np.where(raw > 0, np.nextafter(raw * (1 + 4 * (n + 2) * _U), np.inf), 0.0)
-        return SymbolicModel(znames, model.action_names, exprs, eps,
-                             meta={"coordinates": "z = T s", "T": self.T.tolist()})
+        zmodel = SymbolicModel(znames, model.action_names, exprs, eps,
+                               meta={"coordinates": "z = T s", "T": self.T.tolist()})
+        zmodel._jacobian = self._chain_rule_jacobian(model, s_of_z, Tq)
+        return zmodel
+
+    def _chain_rule_jacobian(self, model, s_of_z: dict, Tq: list) -> tuple:
+        """d z'_k / d (z, a) = sum_l T_kl (d f_l / d (s, a))(T^-1 z, a) [T^-1 on the state columns], exactly
+        (rational T and T^-1): the same derivatives as differentiating the transformed expressions, which
+        sympy does 10-25x slower on their large rational coefficients (lalo: ~4 s per set of coordinates)."""
+        n, Ti = self.n, self.Tinv_exact
+        syms = list(model.symbols)
+        zero = sympy.Integer(0)
+        D = [[sympy.diff(f, v) for v in syms] for f in model.exprs]
+        Dz = [[d.xreplace(s_of_z) if d != 0 else zero for d in row] for row in D]
+        W = [[sympy.Add(*[Dz[l][i] * Ti[i, j] for i in range(n) if Dz[l][i] != 0 and Ti[i, j] != 0])
+              for j in range(n)] + Dz[l][n:] for l in range(n)]
+        return tuple(tuple(sympy.Add(*[Tq[k][l] * W[l][j] for l in range(n) if Tq[k][l] != 0 and W[l][j] != 0])
+                           for j in range(len(syms))) for k in range(n))
 
     def z_of(self, S: np.ndarray) -> np.ndarray:
         """T s in double precision (for choosing the fallback action)."""

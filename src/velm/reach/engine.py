@@ -122,7 +122,7 @@ class CompiledModel:
 
 
 @lru_cache(maxsize=128)
-def _compile_cached(exprs: tuple, symbols: tuple, n: int) -> CompiledModel:
+def _compile_cached(exprs: tuple, symbols: tuple, n: int, jacobian: tuple | None = None) -> CompiledModel:
     m = len(symbols) - n
     f = compile_program(list(exprs), list(symbols), linear_head=True)
     entries, jexprs = [], []
@@ -130,7 +130,7 @@ def _compile_cached(exprs: tuple, symbols: tuple, n: int) -> CompiledModel:
     chi = np.zeros((n, n + m))
     for i, e in enumerate(exprs):
         for j, s in enumerate(symbols):
-            d = sympy.diff(e, s)
+            d = sympy.diff(e, s) if jacobian is None else jacobian[i][j]
             if d == 0:
                 continue
             if not d.free_symbols:
@@ -144,9 +144,13 @@ def _compile_cached(exprs: tuple, symbols: tuple, n: int) -> CompiledModel:
 
 
 def compile_model(model: Any) -> CompiledModel:
-    """Compile a SymbolicModel's expressions and their Jacobian once (cached on the expressions)."""
+    """Compile a SymbolicModel's expressions and their Jacobian once (cached on the expressions).
+
+    A model may carry its exact Jacobian as ``model._jacobian`` (n rows of sympy expressions over its
+    states and actions), as the models in modal coordinates do (``velm.control.coords``: the chain rule through
+    the rational change of coordinates); otherwise sympy differentiates the expressions."""
     syms = tuple(model.symbols)
-    return _compile_cached(tuple(model.exprs), syms, model.n_state)
+    return _compile_cached(tuple(model.exprs), syms, model.n_state, getattr(model, "_jacobian", None))
 
 
 @lru_cache(maxsize=64)
