@@ -380,10 +380,12 @@ def _sin_cos(a, ar, out_s, out_c, want_s, want_c, deg, pi, pj, tt, oddf, fact, K
             jj = (kk + 1 + which) % 4  # cos^(j) = sin^(j+1)
             dk1 = _trig_mag(lo, hi, jj % 2 == 0)
         lag = _lagrange(dk1, fmag, kk, fact)
+        out = out_s if which == 0 else out_c  # one call site: a smaller function to compile
+        r = _series(F, ar, mid, rad, lag, kk, out, deg, pi, pj, tt, K, g_mul, upf, eta)
         if which == 0:
-            rs = _series(F, ar, mid, rad, lag, kk, out_s, deg, pi, pj, tt, K, g_mul, upf, eta)
+            rs = r
         else:
-            rc = _series(F, ar, mid, rad, lag, kk, out_c, deg, pi, pj, tt, K, g_mul, upf, eta)
+            rc = r
     return rs, rc
 
 
@@ -541,21 +543,14 @@ def run_program(codes, a0, a1, ns, mids, rads, partner, lin_mid, A_sum, A_rad, c
                 p = partner[i]
                 if p == -2:
                     continue  # computed with its partner
-                if p >= 0:
-                    si = i if c == SIN else p
-                    ci = p if c == SIN else i
-                    rs, rc = _sin_cos(regc[x], regr[x], regc[si], regc[ci], True, True, deg, pi, pj, tt, oddf, fact,
-                                      K, g_mul, upf, eta)
+                si = i if c == SIN else p  # -1: not wanted
+                ci = i if c == COS else p
+                rs, rc = _sin_cos(regc[x], regr[x], regc[si] if si >= 0 else tmp1, regc[ci] if ci >= 0 else tmp1,
+                                  si >= 0, ci >= 0, deg, pi, pj, tt, oddf, fact, K, g_mul, upf, eta)
+                if si >= 0:
                     regr[si] = rs
+                if ci >= 0:
                     regr[ci] = rc
-                elif c == SIN:
-                    rs, _ = _sin_cos(regc[x], regr[x], regc[i], tmp1, True, False, deg, pi, pj, tt, oddf, fact,
-                                     K, g_mul, upf, eta)
-                    regr[i] = rs
-                else:
-                    _, rc = _sin_cos(regc[x], regr[x], tmp1, regc[i], False, True, deg, pi, pj, tt, oddf, fact,
-                                     K, g_mul, upf, eta)
-                    regr[i] = rc
             elif c == EXP:
                 regr[i] = _exp(regc[x], regr[x], regc[i], deg, pi, pj, tt, oddf, fact, K, g_mul, upf, eta)
         # ---- the linear head: out_i = L_i . inputs + const_i + rest_i
