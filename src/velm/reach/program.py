@@ -41,7 +41,7 @@ class Program:
     ops: list[Op]
     outputs: list[int]
     n_inputs: int
-    texts: list[str] = field(default_factory=list)
+    exprs: list = field(default_factory=list)  # the compiled sympy expressions
     #: with ``linear_head``: output i = lin[i] . inputs + const[i] + (register rest[i], or nothing if -1)
     lin_mid: np.ndarray | None = None
     lin_rad: np.ndarray | None = None
@@ -51,6 +51,11 @@ class Program:
 
     def __len__(self) -> int:
         return len(self.ops)
+
+    @property
+    def texts(self) -> list[str]:
+        """The expressions as text (computed on demand: printing large expressions is slow)."""
+        return [str(e) for e in self.exprs]
 
 
 def _const_interval(e: sympy.Expr) -> Interval:
@@ -148,7 +153,7 @@ def compile_program(exprs: Sequence[sympy.Expr], inputs: Sequence[sympy.Symbol],
         memo[sym] = walk(sub)
     if not linear_head:
         outputs = [walk(e) for e in reduced]
-        return Program(ops, outputs, len(inputs), [str(e) for e in exprs])
+        return Program(ops, outputs, len(inputs), list(exprs))
     n_out, n_in = len(reduced), len(inputs)
     lin = [[sympy.Integer(0)] * n_in for _ in range(n_out)]
     consts = [sympy.Integer(0)] * n_out
@@ -170,7 +175,7 @@ def compile_program(exprs: Sequence[sympy.Expr], inputs: Sequence[sympy.Symbol],
     civ = [_const_interval(c) if c != 0 else Interval(0.0, 0.0) for c in consts]
     const_mid = np.array([float(iv.mid) for iv in civ])
     const_rad = np.array([float(iv.rad) if iv.hi != iv.lo else 0.0 for iv in civ])
-    return Program(ops, [], n_in, [str(e) for e in exprs], lin_mid, lin_rad, const_mid, const_rad, rest)
+    return Program(ops, [], n_in, list(exprs), lin_mid, lin_rad, const_mid, const_rad, rest)
 
 
 def run_tm_stacked(prog: Program, B: Basis, coef: np.ndarray, rad: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
