@@ -27,7 +27,7 @@ def test_chain_rule_jacobian_is_exact(name):
     if co.identity:  # pragma: no cover - the four cases have well-conditioned modal bases
         pytest.skip("identity coordinates")
     zm = co.model(case.model)
-    J = zm._jacobian
+    J = zm._jacobian[2]
     syms = list(zm.symbols)
     assert len(J) == zm.n_state and all(len(row) == len(syms) for row in J)
     rng = np.random.default_rng(4)
@@ -44,3 +44,27 @@ def test_chain_rule_jacobian_is_exact(name):
     # the engine takes it: the compiled Jacobian has the same entries as from differentiation
     cm = compile_model(zm)
     assert cm.jac is None or len(cm.jac_entries) == sum(1 for row in J for d in row if d.free_symbols)
+
+
+def test_carried_jacobian_is_ignored_for_other_expressions():
+    """A model whose expressions are not the ones the Jacobian was attached to is differentiated again: its
+    interval Jacobian is that of the same expressions without a carried Jacobian."""
+    import dataclasses
+
+    from velm.interval import Interval
+    from velm.reach.program import run_interval
+
+    case = benchmark_case("pendulum")
+    ctrl = case.controller
+    A = closed_loop_matrix(case.model, ctrl.K, ctrl.b, case.init_box.mean(axis=1), ctrl.low, ctrl.high)
+    zm = modal_coordinates(A).model(case.model)
+    other = dataclasses.replace(zm, exprs=[e * 2 for e in zm.exprs])
+    other._jacobian = zm._jacobian  # stale on purpose
+    fresh = dataclasses.replace(zm, exprs=[e * 2 for e in zm.exprs])
+    assert not hasattr(fresh, "_jacobian")
+    ins = [Interval(np.array([0.1 * (q + 1)]), np.array([0.1 * (q + 1) + 0.05])) for q in range(len(zm.symbols))]
+    got, _ = run_interval(compile_model(other).jac, ins)
+    ref, _ = run_interval(compile_model(fresh).jac, ins)
+    assert all(np.array_equal(a.lo, b.lo) and np.array_equal(a.hi, b.hi) for a, b in zip(got, ref))
+    stale, _ = run_interval(compile_model(zm).jac, ins)  # the original: half of the entries
+    assert any(not np.array_equal(a.hi, b.hi) for a, b in zip(got, stale))

@@ -143,7 +143,8 @@ class Coordinates:
         eps = np.where(raw > 0, np.nextafter(raw * (1 + 4 * (n + 2) * _U), np.inf), 0.0)
         zmodel = SymbolicModel(znames, model.action_names, exprs, eps,
                                meta={"coordinates": "z = T s", "T": self.T.tolist()})
-        zmodel._jacobian = self._chain_rule_jacobian(model, s_of_z, Tq)
+        # the exact Jacobian, tied to these very expressions and symbols (velm.reach.engine.compile_model)
+        zmodel._jacobian = (zmodel.exprs, tuple(zmodel.symbols), self._chain_rule_jacobian(model, s_of_z, Tq))
         return zmodel
 
     def _chain_rule_jacobian(self, model, s_of_z: dict, Tq: list) -> tuple:

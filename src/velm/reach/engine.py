@@ -146,11 +146,19 @@ def _compile_cached(exprs: tuple, symbols: tuple, n: int, jacobian: tuple | None
 def compile_model(model: Any) -> CompiledModel:
     """Compile a SymbolicModel's expressions and their Jacobian once (cached on the expressions).
 
-    A model may carry its exact Jacobian as ``model._jacobian`` (n rows of sympy expressions over its
-    states and actions), as the models in modal coordinates do (``velm.control.coords``: the chain rule through
-    the rational change of coordinates); otherwise sympy differentiates the expressions."""
+    A model may carry its exact Jacobian as ``model._jacobian = (exprs, symbols, rows)`` (n rows of sympy
+    expressions over its states and actions), as the models in modal coordinates do (``velm.control.coords``:
+    the chain rule through the rational change of coordinates); it is used only while the model's expressions
+    and symbols are those very objects, otherwise sympy differentiates the expressions."""
     syms = tuple(model.symbols)
-    return _compile_cached(tuple(model.exprs), syms, model.n_state, getattr(model, "_jacobian", None))
+    exprs = tuple(model.exprs)
+    jac = getattr(model, "_jacobian", None)
+    if jac is not None:
+        j_exprs, j_syms, rows = jac
+        same = len(j_exprs) == len(exprs) and len(j_syms) == len(syms) and \
+            all(a is b for a, b in zip(j_exprs, exprs)) and all(a is b for a, b in zip(j_syms, syms))
+        jac = rows if same else None
+    return _compile_cached(exprs, syms, model.n_state, jac)
 
 
 @lru_cache(maxsize=64)
