@@ -74,11 +74,12 @@ def test_sweep_with_per_row_thresholds():
 
 @pytest.mark.parametrize("name", ["cartpole", "lalo"])
 def test_rescale_option_is_sound_and_changes_almost_nothing(name):
-    """Flow*'s per-step normalisation only moves the cutoff to normalised units in a single-level engine."""
+    """Flow*'s per-step normalisation (the default) only moves the cutoff to normalised units in a single-level
+    engine: against the absolute cutoff the widths agree to 1e-3."""
     case = benchmark_case(name, eps=EPS)
     H = 60
     c = case.controller
-    base = reach(case.model, c, case.init_box, H, spec=case.spec)
+    base = reach(case.model, c, case.init_box, H, spec=case.spec, rescale=False)
     res = reach_batch(case.model, c.K[None], c.b[None], c.low, c.high, case.init_box, H, spec=case.spec,
                       rescale=True)
     assert res.status[0] == "ok"

@@ -300,7 +300,7 @@ def reach_batch(
     divergence: float = 1e8,
     jac_pad: float = 0.02,
     jac_lookahead: float | None = None,
-    rescale: bool = False,
+    rescale: bool = True,
 ) -> BatchReachResult:
     """Reachable-set enclosures for B controllers and/or B initial boxes in one vectorised computation.
 
@@ -311,8 +311,8 @@ def reach_batch(
     Tuning (every value is sound; see docs/soundness.md §6): ``jac_pad`` pads the box the interval Jacobian
     is evaluated on (relative to its width) and ``jac_lookahead`` stretches it by that many times the last
     step's move, so that later steps can reuse it (None: 4 for Jacobians with sin/cos/exp/division, else 0);
-    ``rescale=True`` applies the cutoff in Flow*'s normalised units (relative to each state's range
-    magnitude) instead of absolutely (§6a: otherwise the per-step normalisation is a no-op here).
+    ``rescale=True`` (the default) applies the cutoff in Flow*'s normalised units (relative to each state's
+    range magnitude), ``False`` absolutely (§6a: otherwise the per-step normalisation is a no-op here).
     """
     with np.errstate(all="ignore"):
         return _reach_batch(model, K, b, low, high, init_boxes, horizon, spec=spec, order=order, cutoff=cutoff,
@@ -724,7 +724,7 @@ def reach(
     split: int | None = None,
     divergence: float = 1e8,
     jac_lookahead: float | None = None,
-    rescale: bool = False,
+    rescale: bool = True,
 ) -> ReachResult:
     """Reachable-set enclosure of one closed loop (see :func:`reach_batch`).
 
