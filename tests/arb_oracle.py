@@ -45,3 +45,18 @@ def arb_eval(e: sympy.Expr, env: dict) -> arb:
         mids = [float(v.mid()) for v in vals]
         return vals[int(np.argmax(mids) if e.func is sympy.Max else np.argmin(mids))]
     raise NotImplementedError(e)
+
+
+def poly_arb(Bs, coef: np.ndarray, z: np.ndarray) -> arb:
+    """The polynomial with coefficients ``coef`` over the monomials of basis ``Bs`` at the point z, in arb."""
+    total = arb(0)
+    zs = [arb(float(v)) for v in z]
+    for c, e in zip(coef, Bs.exponents):
+        if c == 0:
+            continue
+        term = arb(float(c))
+        for zi, ei in zip(zs, e):
+            if ei:
+                term *= zi ** int(ei)
+        total += term
+    return total

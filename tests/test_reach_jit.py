@@ -12,7 +12,7 @@ flint = pytest.importorskip("flint")
 from flint import arb, ctx  # noqa: E402
 from hypothesis import given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
-from arb_oracle import arb_eval  # noqa: E402
+from arb_oracle import arb_eval, poly_arb as _poly_arb  # noqa: E402
 
 from velm.expr import parse_arith, symbol  # noqa: E402
 from velm.reach import jit, reach_batch  # noqa: E402
@@ -27,20 +27,6 @@ ctx.prec = 200
 
 BENCHMARKS = ["pendulum", "acc", "obstacle", "obstacle_mid", "road_2d", "car_racing", "cartpole", "cartpole_move",
               "cartpole_swing", "lalo"]
-
-
-def _poly_arb(Bs, coef: np.ndarray, z: np.ndarray) -> arb:
-    total = arb(0)
-    zs = [arb(float(v)) for v in z]
-    for c, e in zip(coef, Bs.exponents):
-        if c == 0:
-            continue
-        term = arb(float(c))
-        for zi, ei in zip(zs, e):
-            if ei:
-                term *= zi ** int(ei)
-        total += term
-    return total
 
 
 def _within(Bs, coef: np.ndarray, rad: float, z: np.ndarray, exact: arb) -> bool:

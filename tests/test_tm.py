@@ -11,7 +11,7 @@ import sympy
 
 flint = pytest.importorskip("flint")
 from flint import arb, ctx  # noqa: E402
-from arb_oracle import arb_eval  # noqa: E402
+from arb_oracle import arb_eval, poly_arb as _poly_arb  # noqa: E402
 
 from velm.errors import ExpressionError  # noqa: E402
 from velm.expr import parse_arith, symbol  # noqa: E402
@@ -20,20 +20,6 @@ from velm.reach.tm import TM, basis  # noqa: E402
 from velm.interval import Interval  # noqa: E402
 
 ctx.prec = 200
-
-
-def _poly_arb(Bs, coef: np.ndarray, z: np.ndarray) -> arb:
-    total = arb(0)
-    zs = [arb(float(v)) for v in z]
-    for c, e in zip(coef, Bs.exponents):
-        if c == 0:
-            continue
-        term = arb(float(c))
-        for zi, ei in zip(zs, e):
-            if ei:
-                term *= zi ** int(ei)
-        total += term
-    return total
 
 
 def _within(Bs, t: TM, i: int, z: np.ndarray, exact: arb) -> bool:

@@ -817,29 +817,17 @@ def remainder_update(Phi, JrP, G, Gn, t, Q, qr, g, eps, qlo, qhi, clip_lo, clip_
 
 # ------------------------------------------------------------------------------------------- intervals
 @njit(cache=True)
-def _pow_up_iv(x, n):
-    """Upper bound of x**n for x >= 0, every product rounded up (``interval._pow_up``)."""
+def _pow_iv(x, n, up):
+    """Upper (``up``) or lower bound of x**n for x >= 0 by square and multiply, every product rounded in that
+    direction (``interval._pow_up`` / ``_pow_down``); NaN (0 * inf) gives 0."""
     r = 1.0
     base = x
     while n:
         if n & 1:
-            r = np.nextafter(r * base, np.inf)
+            r = np.nextafter(r * base, np.inf) if up else max(np.nextafter(r * base, -np.inf), 0.0)
         n >>= 1
         if n:
-            base = np.nextafter(base * base, np.inf)
-    return 0.0 if r != r else r
-
-
-@njit(cache=True)
-def _pow_down_iv(x, n):
-    r = 1.0
-    base = x
-    while n:
-        if n & 1:
-            r = max(np.nextafter(r * base, -np.inf), 0.0)
-        n >>= 1
-        if n:
-            base = max(np.nextafter(base * base, -np.inf), 0.0)
+            base = np.nextafter(base * base, np.inf) if up else max(np.nextafter(base * base, -np.inf), 0.0)
     return 0.0 if r != r else r
 
 
@@ -932,11 +920,11 @@ def run_interval_program(codes, a0, a1, ns, ivlo, ivhi, outputs, xlo, xhi, rows,
                 ah = abs(xh)
                 if e % 2 == 0:
                     mig = 0.0 if (xl <= 0.0 and xh >= 0.0) else min(al, ah)
-                    lo = _pow_down_iv(mig, e)
-                    hi = _pow_up_iv(max(al, ah), e)
+                    lo = _pow_iv(mig, e, False)
+                    hi = _pow_iv(max(al, ah), e, True)
                 else:
-                    lo = _pow_down_iv(al, e) if xl >= 0.0 else -_pow_up_iv(al, e)
-                    hi = _pow_up_iv(ah, e) if xh >= 0.0 else -_pow_down_iv(ah, e)
+                    lo = _pow_iv(al, e, False) if xl >= 0.0 else -_pow_iv(al, e, True)
+                    hi = _pow_iv(ah, e, True) if xh >= 0.0 else -_pow_iv(ah, e, False)
             elif c == RECIP:
                 xl = rlo[x]
                 xh = rhi[x]
