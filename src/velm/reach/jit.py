@@ -891,27 +891,20 @@ def run_interval_program(codes, a0, a1, ns, ivlo, ivhi, outputs, xlo, xhi, rows,
             elif c == CONST:
                 lo = ivlo[i]
                 hi = ivhi[i]
-            elif c == ADD or c == ADDC:
-                if c == ADD:
-                    ylo = rlo[a1[i]]
-                    yhi = rhi[a1[i]]
+            elif c == ADD or c == ADDC or c == MUL or c == SCALE:
+                # the second operand: a register (add, mul) or the op's constant interval (addc, scale)
+                two_regs = c == ADD or c == MUL
+                ylo = rlo[a1[i]] if two_regs else ivlo[i]
+                yhi = rhi[a1[i]] if two_regs else ivhi[i]
+                if c == ADD or c == ADDC:
+                    lo = np.nextafter(rlo[x] + ylo, -np.inf)
+                    hi = np.nextafter(rhi[x] + yhi, np.inf)
+                    if lo != lo:  # inf + (-inf): only from unbounded operands, the sum is unbounded
+                        lo = -np.inf
+                    if hi != hi:
+                        hi = np.inf
                 else:
-                    ylo = ivlo[i]
-                    yhi = ivhi[i]
-                lo = np.nextafter(rlo[x] + ylo, -np.inf)
-                hi = np.nextafter(rhi[x] + yhi, np.inf)
-                if lo != lo:
-                    lo = -np.inf
-                if hi != hi:
-                    hi = np.inf
-            elif c == MUL or c == SCALE:
-                if c == MUL:
-                    ylo = rlo[a1[i]]
-                    yhi = rhi[a1[i]]
-                else:
-                    ylo = ivlo[i]
-                    yhi = ivhi[i]
-                lo, hi = _iv_mul(rlo[x], rhi[x], ylo, yhi)
+                    lo, hi = _iv_mul(rlo[x], rhi[x], ylo, yhi)
             elif c == POW:
                 e = ns[i]
                 xl = rlo[x]
