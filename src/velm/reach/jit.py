@@ -617,8 +617,6 @@ def observe(p, G, used, g, M, aM, n_lin, gn, Ar, ar_any, c_hi, bt, has_ctl, box_
     Bn, n, N = p.shape
     nr = M.shape[1]
     m = nr - n_lin
-    plo = np.empty((Bn, n))
-    phi = np.empty((Bn, n))
     Rlo = np.empty((Bn, n))
     Rhi = np.empty((Bn, n))
     big = np.zeros(Bn, dtype=np.bool_)
@@ -643,10 +641,10 @@ def observe(p, G, used, g, M, aM, n_lin, gn, Ar, ar_any, c_hi, bt, has_ctl, box_
             d, u, s = _bounds3(p[b, j], oddf)
             sp[j] = _up(s, upf, eta)
             c0 = p[b, j, 0]
-            plo[b, j] = np.nextafter(c0 - _up(_up(d, upf, eta), upf, eta), -np.inf)
-            phi[b, j] = np.nextafter(c0 + _up(_up(u, upf, eta), upf, eta), np.inf)
-            Rlo[b, j] = np.nextafter(plo[b, j] - g[b, j], -np.inf)
-            Rhi[b, j] = np.nextafter(phi[b, j] + g[b, j], np.inf)
+            plo = np.nextafter(c0 - _up(_up(d, upf, eta), upf, eta), -np.inf)  # range of p
+            phi = np.nextafter(c0 + _up(_up(u, upf, eta), upf, eta), np.inf)
+            Rlo[b, j] = np.nextafter(plo - g[b, j], -np.inf)
+            Rhi[b, j] = np.nextafter(phi + g[b, j], np.inf)
             if use_box:
                 lo[b, j] = box_lo[b, j]
                 hi[b, j] = box_hi[b, j]
