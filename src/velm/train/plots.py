@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["plot_run", "plot_curves", "plot_boxes"]
+__all__ = ["plot_run", "plot_curves", "plot_boxes", "plot_epoch"]
 
 _PHASE_COLOURS = {"random": "#999999", "shielded": "#1f77b4", "sac": "#d62728"}
 
@@ -88,67 +88,194 @@ def _set_polygons(boxes: np.ndarray, T: np.ndarray | None, i: int, j: int) -> li
     return polys
 
 
+def _slice_states(card, gx: np.ndarray, gy: np.ndarray, i: int, j: int, fixed: np.ndarray) -> np.ndarray:
+    """Grid points of the (i, j) plane with the other state variables at ``fixed``."""
+    S = np.broadcast_to(fixed, gx.shape + (card.n_state,)).copy()
+    S[..., i], S[..., j] = gx, gy
+    return S
+
+
+def _unsafe_grid(card, spec, xlim, ylim, i: int, j: int, fixed: np.ndarray, res: int = 300):
+    gx, gy = np.meshgrid(np.linspace(*xlim, res), np.linspace(*ylim, res))
+    bad = ~np.asarray(spec.holds(_slice_states(card, gx, gy, i, j, fixed)), dtype=bool)
+    return gx, gy, bad
+
+
+def _context_limits(card, spec, lo: np.ndarray, hi: np.ndarray, i: int, j: int, fixed: np.ndarray):
+    """The smallest window around the data (its bounding box grown 1.5x, 3x, 6x, ... up to 200x about its
+    centre) in which part of the unsafe slice is visible; None when the unsafe set is not in reach."""
+    centre = (lo + hi) / 2
+    half = np.maximum((hi - lo) / 2, 1e-3 * np.maximum(1.0, np.abs(centre)))
+    for grow in (1.5, 3.0, 6.0, 12.0, 25.0, 50.0, 100.0, 200.0):
+        xlim = (centre[0] - grow * half[0], centre[0] + grow * half[0])
+        ylim = (centre[1] - grow * half[1], centre[1] + grow * half[1])
+        _, _, bad = _unsafe_grid(card, spec, xlim, ylim, i, j, fixed, res=120)
+        if bad.any():
+            # keep the window but make sure the safe side around the data stays the larger part
+            return xlim, ylim
+    return None
+
+
+def _draw_unsafe(ax, card, spec, i: int, j: int, fixed: np.ndarray) -> np.ndarray | None:
+    """Shade the unsafe part of the current view and draw the boundary of the safe set as a line."""
+    gx, gy, bad = _unsafe_grid(card, spec, ax.get_xlim(), ax.get_ylim(), i, j, fixed)
+    if not bad.any():
+        return None
+    ax.contourf(gx, gy, bad.astype(float), levels=[0.5, 1.5], colors=["#e57373"], alpha=0.4, zorder=0)
+    if not bad.all():
+        ax.contour(gx, gy, bad.astype(float), levels=[0.5], colors=["#b71c1c"], linewidths=1.2, zorder=1)
+    return np.stack([gx[bad], gy[bad]], axis=-1)
+
+
+def _closest_approach(points: np.ndarray, unsafe_pts: np.ndarray | None) -> float | None:
+    """Distance in the plotted plane from the trajectories to the nearest unsafe grid point (None: none seen)."""
+    if unsafe_pts is None or len(points) == 0:
+        return None
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(unsafe_pts).query(points)
+    return float(np.min(d))
+
+
 def plot_boxes(card, boxes: np.ndarray, trajectories: list[np.ndarray], interventions: list[np.ndarray],
                out: Path, title: str, T: np.ndarray | None = None) -> Path:
-    """The verified sets projected on two state variables, shielded real trajectories, intervention points.
+    """The verified sets projected on two state variables, shielded real trajectories, intervention points and
+    the safe set's boundary: on the left a view wide enough to show the nearest unsafe region (with the
+    closest approach of the trajectories to it), on the right the detail of the sets.
 
     The shield's sets are {s : T s in B_i} for boxes B_i in coordinates z = T s (T = identity when the
-    distillation kept the original coordinates); they are drawn as the projections of those parallelotopes."""
+    distillation kept the original coordinates); they are drawn as the projections of those parallelotopes.
+    When the formula involves more than the two plotted variables, the unsafe region drawn is the slice
+    with the other state variables at the centre of the first set."""
     plt = _mpl()
-    i, j = _projection_dims(card)
-    fig, ax = plt.subplots(figsize=(6, 5), dpi=110)
-    from matplotlib.patches import Polygon
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch, Polygon
 
-    for poly in _set_polygons(np.asarray(boxes, dtype=float), T, i, j):
-        ax.add_patch(Polygon(poly, closed=True, fc="#9ee09e", ec="none", alpha=0.35))
-    ax.autoscale_view()
-    for k, (traj, iv) in enumerate(zip(trajectories, interventions)):
-        ax.plot(traj[:, i], traj[:, j], "-", lw=0.9, color="#1f77b4", label="shielded real episodes" if k == 0 else None)
-        if np.any(iv):
-            ax.plot(traj[:-1][iv, i], traj[:-1][iv, j], "o", ms=3.5, color="#ffb000",
-                    label="interventions" if k == 0 else None)
-    # the unsafe set, exactly when the formula only involves the two plotted variables
+    i, j = _projection_dims(card)
     spec = card.spec_obj()
+    boxes = np.asarray(boxes, dtype=float)
+    polys = _set_polygons(boxes, T, i, j)
+    s_centre = np.mean(np.asarray(polys[0]), axis=0) if polys else np.zeros(2)
+    B0 = boxes[0]
+    z0 = B0.mean(axis=1)
+    fixed = z0 if T is None else np.linalg.solve(T, z0)
+    fixed = np.asarray(fixed, dtype=float)
+    fixed[i], fixed[j] = s_centre
+    pts = [p for p in polys] + [np.asarray(t)[:, [i, j]] for t in trajectories]
+    allp = np.concatenate(pts) if pts else np.zeros((1, 2))
+    lo, hi = allp.min(axis=0), allp.max(axis=0)
     involved = set()
     for atom in spec.atoms:
         involved |= {str(s) for s in atom.expr.free_symbols}
-    if involved <= {card.state_names[i], card.state_names[j]}:
-        x0, x1 = ax.get_xlim()
-        y0, y1 = ax.get_ylim()
-        gx, gy = np.meshgrid(np.linspace(x0, x1, 300), np.linspace(y0, y1, 300))
-        S = np.zeros(gx.shape + (card.n_state,))
-        S[..., i], S[..., j] = gx, gy
-        bad = ~spec.holds(S)
-        if bad.any():
-            ax.contourf(gx, gy, bad.astype(float), levels=[0.5, 1.5], colors=["#e57373"], alpha=0.45)
-            ax.plot([], [], "s", color="#e57373", label="unsafe")
-    ax.plot([], [], "s", color="#9ee09e", label="verified sets (inductive)")
-    ax.set_xlabel(card.state_names[i])
-    ax.set_ylabel(card.state_names[j])
-    ax.legend(frameon=False, fontsize=8, loc="best")
-    ax.set_title(title)
-    fig.tight_layout()
+    sliced = not involved <= {card.state_names[i], card.state_names[j]}
+    context = _context_limits(card, spec, lo, hi, i, j, fixed)
+
+    panels = 2 if context is not None else 1
+    fig, axes = plt.subplots(1, panels, figsize=(5.6 * panels, 5.0), dpi=110, squeeze=False)
+    axes = axes[0]
+    closest = None
+    for p, ax in enumerate(axes):
+        for poly in polys:
+            ax.add_patch(Polygon(poly, closed=True, fc="#9ee09e", ec="none", alpha=0.35, zorder=2))
+        ax.add_patch(Polygon(polys[0], closed=True, fc="none", ec="#2e7d32", lw=1.0, zorder=3))
+        for traj, iv in zip(trajectories, interventions):
+            traj = np.asarray(traj)
+            ax.plot(traj[:, i], traj[:, j], "-", lw=0.9, color="#1f77b4", zorder=4)
+            iv = np.asarray(iv, dtype=bool)
+            if np.any(iv):
+                ax.plot(traj[:-1][iv, i], traj[:-1][iv, j], "o", ms=3.5, color="#ffb000", mec="#8a6100",
+                        mew=0.4, zorder=5)
+        if p == 0 and context is not None:
+            ax.set_xlim(*context[0])
+            ax.set_ylim(*context[1])
+            ax.set_title("whole picture: verified sets and the unsafe set", fontsize=9)
+        else:
+            pad_x, pad_y = 0.05 * max(hi[0] - lo[0], 1e-9), 0.05 * max(hi[1] - lo[1], 1e-9)
+            ax.set_xlim(lo[0] - pad_x, hi[0] + pad_x)
+            ax.set_ylim(lo[1] - pad_y, hi[1] + pad_y)
+            ax.set_title("detail: the verified sets" if panels == 2 else "verified sets (no unsafe state nearby)",
+                         fontsize=9)
+        unsafe_pts = _draw_unsafe(ax, card, spec, i, j, fixed)
+        if p == 0 and trajectories:
+            closest = _closest_approach(np.concatenate([np.asarray(t)[:, [i, j]] for t in trajectories]), unsafe_pts)
+        ax.set_xlabel(card.state_names[i])
+        ax.set_ylabel(card.state_names[j])
+    any_iv = any(np.any(np.asarray(iv, dtype=bool)) for iv in interventions)
+    n_iv = int(sum(int(np.sum(np.asarray(iv, dtype=bool))) for iv in interventions))
+    n_steps = int(sum(len(np.asarray(iv)) for iv in interventions))
+    handles = [Patch(fc="#9ee09e", alpha=0.6, label="verified sets (inductive)"),
+               Patch(fc="none", ec="#2e7d32", label="initial set"),
+               Line2D([], [], color="#1f77b4", lw=0.9, label="shielded real episodes")]
+    if any_iv:
+        handles.append(Line2D([], [], ls="none", marker="o", ms=4, color="#ffb000", mec="#8a6100",
+                              label=f"shield interventions ({n_iv} of {n_steps} steps)"))
+    else:
+        handles.append(Line2D([], [], ls="none", label=f"no shield intervention ({n_steps} steps)"))
+    unsafe_label = "unsafe" + (" (slice: other states at the initial set's centre)" if sliced else "")
+    handles += [Patch(fc="#e57373", alpha=0.5, label=unsafe_label),
+                Line2D([], [], color="#b71c1c", lw=1.2, label="boundary of the safe set")]
+    if closest is not None:
+        handles.append(Line2D([], [], ls="none", label=f"closest approach to unsafe (in this plane): {closest:.3g}"))
+    fig.legend(handles=handles, loc="lower center", ncol=3, frameon=False, fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout(rect=(0, 0.12, 1, 0.95))
     fig.savefig(out)
     plt.close(fig)
     return out
 
 
+def _epoch_files(path: Path) -> list[tuple[int, Path, Path]]:
+    """(epoch, controller file, trajectory file) for every epoch that has both."""
+    out = []
+    for traj in sorted((path / "trajectories").glob("epoch_*.npz")):
+        try:
+            e = int(traj.stem.split("_", 1)[1])
+        except ValueError:
+            continue
+        ctl = path / "controllers" / f"epoch_{e}.json"
+        if ctl.is_file():
+            out.append((e, ctl, traj))
+    return sorted(out)
+
+
+def plot_epoch(path: Path, card, epoch: int, out: Path | None = None) -> Path:
+    """The verified-set plot of one epoch of the run in ``path`` (from its controller and trajectory files)."""
+    from velm.control.distill import VerifiedController
+    from velm.errors import ConfigError
+
+    files = {e: (c, t) for e, c, t in _epoch_files(path)}
+    if epoch not in files:
+        raise ConfigError(f"{path}: no verified controller with shielded trajectories for epoch {epoch}; "
+                          f"epochs with both: {sorted(files) or 'none'}")
+    ctl_file, traj_file = files[epoch]
+    verified = VerifiedController.load(ctl_file)
+    with np.load(traj_file) as z:
+        trajs = [z[k] for k in sorted(z.files) if k.startswith("states_")]
+        ivs = [z[k] for k in sorted(z.files) if k.startswith("intervened_")]
+    coords = verified.coords
+    T = None if coords is None or getattr(coords, "identity", True) else np.asarray(coords.T, dtype=float)
+    out = out or path / "plots" / f"boxes_epoch_{epoch}.png"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    return plot_boxes(card, np.asarray(verified.boxes), trajs, ivs, out,
+                      f"{card.name}, epoch {epoch}: verified sets and shielded real episodes", T=T)
+
+
 def plot_run(rd, run: Any) -> list[Path]:
-    """All plots of a finished run into ``<run>/plots``."""
+    """All plots of a finished run into ``<run>/plots``: the curves, one verified-set plot per epoch
+    (``boxes_epoch_<e>.png``) and the last of them again as ``boxes.png``."""
     cfg = run.cfg
     out = []
     metrics = rd.rows("metrics.csv")
     if metrics:
         out.append(plot_curves(metrics, rd.path / "plots" / "curves.png",
                                f"{run.card.name} — {cfg.method}, seed {cfg.seed}"))
-    traj_file = rd.path / "trajectories" / "latest.npz"
-    if run.verified is not None and traj_file.exists():
-        with np.load(traj_file) as z:
-            trajs = [z[k] for k in sorted(z.files) if k.startswith("states_")]
-            ivs = [z[k] for k in sorted(z.files) if k.startswith("intervened_")]
-        coords = getattr(run.verified, "coords", None)
-        T = None if coords is None or getattr(coords, "identity", True) else np.asarray(coords.T, dtype=float)
-        out.append(plot_boxes(run.card, np.asarray(run.verified.boxes), trajs, ivs,
-                              rd.path / "plots" / "boxes.png", f"{run.card.name}: verified sets and shielded episodes",
-                              T=T))
+    epochs = _epoch_files(rd.path)
+    for e, _, _ in epochs:
+        out.append(plot_epoch(rd.path, run.card, e))
+    if epochs:
+        import shutil
+
+        latest = rd.path / "plots" / "boxes.png"
+        shutil.copyfile(out[-1], latest)
+        out.append(latest)
     return out
