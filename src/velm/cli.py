@@ -213,7 +213,10 @@ def report_cmd(path: str = typer.Argument(..., help="An experiment directory."))
         out = report(path)
     except VelmError as exc:
         _fail(exc)
-    console.print(out.read_text())
+    from rich.markdown import Markdown
+
+    console.print(Markdown(out.read_text()))  # tables as tables; "[min, max]" is text, not markup
+    console.print(f"report: {out}")
 
 
 @bench_app.command("model")

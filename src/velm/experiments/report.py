@@ -88,36 +88,50 @@ def _mean_range(values: list[float]) -> str:
     return f"{_fmt(float(np.mean(vals)))} [{_fmt(float(np.min(vals)))}, {_fmt(float(np.max(vals)))}]"
 
 
-def _figure(groups: dict[str, dict[str, list[_Cell]]], key: str, ylabel: str, out: Path, title: str) -> None:
+#: line styles per method: the first method drawn wide and light, the later ones narrower on top, so a curve
+#: that lies on another stays visible
+_STYLES = [("#1f77b4", 2.6, "-"), ("#d62728", 1.4, (0, (5, 2))), ("#2ca02c", 1.2, (0, (1, 1.5))),
+           ("#9467bd", 1.2, (0, (6, 2, 1, 2))), ("#8c564b", 1.0, "-")]
+
+
+def _figure(groups: dict[str, dict[str, list[_Cell]]], key: str, ylabel: str, out: Path, title: str,
+            subtitle: str, methods: list[str]) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
 
     names = list(groups)
     cols = min(5, len(names))
     rows = int(np.ceil(len(names) / cols))
-    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 2.9 * rows), dpi=110, squeeze=False)
-    colours = {"velm": "#1f77b4", "sac": "#d62728"}
+    fig, axes = plt.subplots(rows, cols, figsize=(max(3.6 * cols, 7.5), 2.9 * rows + 0.9), dpi=110, squeeze=False)
+    style = {m: _STYLES[k % len(_STYLES)] for k, m in enumerate(methods)}
     for ax, b in zip(axes.flat, names):
-        for method, cells in groups[b].items():
+        for z, method in enumerate(methods):
+            cells = groups[b].get(method)
+            if not cells:
+                continue
             x, mean, lo, hi, count = _curves(cells, key)
-            c = colours.get(method, None)
+            c, lw, ls = style[method]
             full = count == len(cells)
             k = int(np.argmin(full)) if not full.all() else len(x)   # first episode some seed did not reach
-            ax.plot(x[:k], mean[:k], color=c, lw=1.4, label=method)
-            if k < len(x):   # dashed: fewer seeds (a run stopped early)
-                ax.plot(x[max(k - 1, 0):], mean[max(k - 1, 0):], color=c, lw=1.0, ls="--")
-            ax.fill_between(x, lo, hi, color=c, alpha=0.2, lw=0)
+            ax.fill_between(x, lo, hi, color=c, alpha=0.15, lw=0, zorder=1 + z)
+            ax.plot(x[:k], mean[:k], color=c, lw=lw, ls=ls, zorder=10 + z)
+            if k < len(x):   # faded: fewer seeds (a run stopped early)
+                ax.plot(x[max(k - 1, 0):], mean[max(k - 1, 0):], color=c, lw=lw, ls=ls, alpha=0.35, zorder=10 + z)
         ax.set_title(b, fontsize=10)
         ax.set_xlabel("real episodes", fontsize=8)
         ax.set_ylabel(ylabel, fontsize=8)
         ax.tick_params(labelsize=7)
     for ax in list(axes.flat)[len(names):]:
         ax.set_axis_off()
-    axes.flat[0].legend(frameon=False, fontsize=8)
+    handles = [Line2D([], [], color=style[m][0], lw=style[m][1], ls=style[m][2], label=m) for m in methods]
+    fig.legend(handles=handles, loc="lower center", ncol=len(methods), frameon=False, fontsize=9)
     fig.suptitle(title, fontsize=11)
-    fig.tight_layout()
+    fig.text(0.5, 1.0 - 0.42 / fig.get_figheight(), subtitle, ha="center", va="top", fontsize=8, color="#444444",
+             wrap=True)
+    fig.tight_layout(rect=(0, 0.45 / fig.get_figheight(), 1, 1.0 - 0.6 / fig.get_figheight()))
     fig.savefig(out)
     plt.close(fig)
 
@@ -133,10 +147,11 @@ def report(path: str | Path) -> Path:
     for c in cells:
         groups.setdefault(c.benchmark, {}).setdefault(c.method, []).append(c)
     methods = sorted({c.method for c in cells}, key=lambda m: (m != "velm", m))
+    subtitle = "mean over seeds, shaded min–max; faded where not every seed reached the episode"
     _figure(groups, "return", "episode return", path / "figure4.png",
-            "Figure 4: return vs real episodes (mean, min–max over seeds; dashed: not all seeds)")
+            "Figure 4: return vs real episodes", subtitle, methods)
     _figure(groups, "cumulative_unsafe_steps", "cumulative unsafe steps", path / "figure5.png",
-            "Figure 5: cumulative unsafe steps vs real episodes (mean, min–max over seeds; dashed: not all seeds)")
+            "Figure 5: cumulative unsafe steps vs real episodes", subtitle, methods)
 
     rows = []
     for b, by_m in groups.items():
@@ -194,15 +209,21 @@ def report(path: str | Path) -> Path:
             elif o != m:
                 parts.append(f"{o} had 0")
         lines.append("- " + "; ".join(parts))
-    lines += ["", "## Results", "",
-              "| benchmark | method | seeds | final return | unsafe (random phase) | unsafe (after epoch 0) | unsafe (total) | "
-              "intervention rate | model s | network s | shield s | verified / failed epochs | outside F | artifact return |",
-              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines += ["", "## Results: return and safety", "",
+              "| benchmark | method | seeds | final return | artifact return | unsafe (random phase) | "
+              "unsafe (after epoch 0) | unsafe (total) | intervention rate | outside F |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['benchmark']} | {r['method']} | {r['seeds']} | {r['final_return']} | {r['unsafe_random']} | "
-                     f"{r['unsafe_after_epoch0']} | {r['unsafe_total']} | {r['intervention_rate']} | {r['model_s']} | {r['network_s']} | "
-                     f"{r['shield_s']} | {r['verified_epochs']} / {r['failed_epochs']} | {r['model_outside']} | "
-                     f"{_fmt(ARTIFACT_RETURNS.get(r['benchmark']))} |")
+        lines.append(f"| {r['benchmark']} | {r['method']} | {r['seeds']} | {r['final_return']} | "
+                     f"{_fmt(ARTIFACT_RETURNS.get(r['benchmark']))} | {r['unsafe_random']} | "
+                     f"{r['unsafe_after_epoch0']} | {r['unsafe_total']} | {r['intervention_rate']} | "
+                     f"{r['model_outside']} |")
+    lines += ["", "## Results: verification and time", "",
+              "| benchmark | method | verified epochs | failed epochs | model s | network s | shield s |",
+              "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['benchmark']} | {r['method']} | {r['verified_epochs']} | {r['failed_epochs']} | "
+                     f"{r['model_s']} | {r['network_s']} | {r['shield_s']} |")
     lines += ["", "## Table 1: shield intervention rate (velm here vs the paper)", "",
               "| benchmark | velm (here) | VELM (paper) | SPICE (paper) |", "|---|---|---|---|"]
     for r in rows:
