@@ -204,6 +204,22 @@ def experiment(
             _fail(exc)
 
 
+@app.command("plot")
+def plot_cmd(
+    run_dir: str = typer.Argument(..., help="A run directory."),
+    epoch: Optional[int] = typer.Option(None, "--epoch", help="Only this epoch (default: every epoch)."),
+) -> None:
+    """Draw the verified sets, shielded real trajectories, interventions and the unsafe set of a run's epochs."""
+    from velm.train.plots import plot_run_dir
+
+    try:
+        paths = plot_run_dir(run_dir, epoch)
+    except VelmError as exc:
+        _fail(exc)
+    for p in paths:
+        console.print(str(p), markup=False)
+
+
 @app.command("report")
 def report_cmd(path: str = typer.Argument(..., help="An experiment directory.")) -> None:
     """Aggregate an experiment into report.md, CSV tables and Figures 4 and 5."""

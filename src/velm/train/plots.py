@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["plot_run", "plot_curves", "plot_boxes", "plot_epoch"]
+__all__ = ["plot_run", "plot_curves", "plot_boxes", "plot_epoch", "plot_run_dir"]
 
 _PHASE_COLOURS = {"random": "#999999", "shielded": "#1f77b4", "sac": "#d62728"}
 
@@ -258,6 +258,24 @@ def plot_epoch(path: Path, card, epoch: int, out: Path | None = None) -> Path:
     out.parent.mkdir(parents=True, exist_ok=True)
     return plot_boxes(card, np.asarray(verified.boxes), trajs, ivs, out,
                       f"{card.name}, epoch {epoch}: verified sets and shielded real episodes", T=T)
+
+
+def plot_run_dir(path: str | Path, epoch: int | None = None) -> list[Path]:
+    """Re-draw the verified-set plot of one epoch (default: every epoch) of a run directory, from its files."""
+    import json
+
+    from velm.benchmarks import card_from_dict
+    from velm.errors import ConfigError
+
+    path = Path(path)
+    try:
+        card = card_from_dict(json.loads((path / "config.json").read_text())["card"])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ConfigError(f"{path}: not a velm run directory (config.json unreadable: {exc})") from exc
+    epochs = [e for e, _, _ in _epoch_files(path)] if epoch is None else [epoch]
+    if not epochs:
+        raise ConfigError(f"{path}: no epoch with a verified controller and shielded trajectories to plot")
+    return [plot_epoch(path, card, e) for e in epochs]
 
 
 def plot_run(rd, run: Any) -> list[Path]:
