@@ -12,7 +12,7 @@ from flint import arb, ctx  # noqa: E402
 from arb_oracle import arb_eval  # noqa: E402
 
 from velm.control.coords import closed_loop_matrix, modal_coordinates  # noqa: E402
-from velm.reach.cases import benchmark_case  # noqa: E402
+from velm.bench.cases import benchmark_case  # noqa: E402
 from velm.reach.engine import compile_model  # noqa: E402
 
 ctx.prec = 200

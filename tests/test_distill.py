@@ -21,7 +21,7 @@ from velm.control import (
 from velm.control.coords import interval_matvec, interval_matvec_point, modal_coordinates
 from velm.errors import ConfigError
 from velm.model import SymbolicModel
-from velm.shield.bench import heuristic_policy, learned_model
+from velm.bench.shield import heuristic_policy, learned_model
 
 
 def test_ridge_init_recovers_a_linear_policy():

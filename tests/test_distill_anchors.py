@@ -7,7 +7,7 @@ import velm.benchmarks as vb
 from velm.control import DistillConfig, approximate_card
 from velm.control.anchors import blend, fixed_point, lqr_anchors
 from velm.shield import Shield
-from velm.shield.bench import adversarial_policy, heuristic_policy, learned_model
+from velm.bench.shield import adversarial_policy, heuristic_policy, learned_model
 
 
 def destabilising(S):

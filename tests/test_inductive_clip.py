@@ -16,7 +16,7 @@ from velm.control.lqr import dlqr, linearise
 from velm.control.inductive import clip_excess, reach_options
 from velm.control.policy import rollout
 from velm.model import SymbolicModel
-from velm.shield.bench import learned_model
+from velm.bench.shield import learned_model
 from velm.spec import parse
 
 H = 40

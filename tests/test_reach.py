@@ -13,7 +13,7 @@ from velm.control import TimeVaryingLinear
 from velm.control.lqr import dlqr, linearise, lqr_controller
 from velm.model import SymbolicModel
 from velm.reach import reach, reach_batch, split_box
-from velm.reach.cases import benchmark_case, sample_initial, simulate
+from velm.bench.cases import benchmark_case, sample_initial, simulate
 from velm.spec import parse as parse_spec
 
 ALL = list(benchmark_names())
@@ -288,7 +288,7 @@ def test_lqr_stabilises_linearisation(name):
 
 
 def _eq(case):
-    from velm.reach.cases import equilibrium
+    from velm.bench.cases import equilibrium
 
     return equilibrium(case.model, case.init_box.mean(axis=1), np.zeros(case.model.n_action))
 

@@ -16,7 +16,7 @@ from arb_oracle import arb_eval, poly_arb as _poly_arb  # noqa: E402
 
 from velm.expr import parse_arith, symbol  # noqa: E402
 from velm.reach import jit, reach_batch  # noqa: E402
-from velm.reach.cases import benchmark_case, sample_initial, simulate  # noqa: E402
+from velm.bench.cases import benchmark_case, sample_initial, simulate  # noqa: E402
 from velm.reach.engine import _jac_index, compile_model  # noqa: E402
 from velm.reach.program import compile_program, run_interval, run_tm_stacked  # noqa: E402
 from velm.reach.tm import basis  # noqa: E402

@@ -12,7 +12,7 @@ import pytest
 
 from velm.control import TimeVaryingLinear
 from velm.reach import reach, reach_batch
-from velm.reach.cases import benchmark_case, sample_initial, simulate
+from velm.bench.cases import benchmark_case, sample_initial, simulate
 from velm.reach.tm import TM, basis
 
 EPS = 1e-3

@@ -8,7 +8,7 @@ import pytest
 import velm.benchmarks as vb
 from velm.control import approximate_card
 from velm.shield import Shield
-from velm.shield.bench import adversarial_policy, heuristic_policy, learned_model
+from velm.bench.shield import adversarial_policy, heuristic_policy, learned_model
 
 ROLLOUTS = 1000
 

@@ -225,7 +225,7 @@ def bench_model(
     operon_preset: str = typer.Option("default", help="default | medium | test"),
 ) -> None:
     """Model learning: seconds to fit, held-out NRMSE, eps, delta_M, expression size, open-loop error."""
-    from velm.model.bench import bench_rows, format_rows
+    from velm.bench.model import bench_rows, format_rows
     from velm.model.config import LearnConfig, OperonConfig
 
     presets = {"default": OperonConfig, "medium": OperonConfig.medium_preset, "test": OperonConfig.test_preset}
@@ -248,7 +248,7 @@ def bench_reach(
     fallback: bool = typer.Option(False, help="Also time the numpy code (VELM_JIT=0), interleaved, for the ratio."),
 ) -> None:
     """Reachability: ms per call, ms per controller in a batch of 21, enclosure / Monte-Carlo hull widths."""
-    from velm.reach.bench import bench_rows, format_table
+    from velm.bench.reach import bench_rows, format_table
 
     try:
         ks = [int(k) for k in orders.split(",") if k.strip()]
@@ -265,7 +265,7 @@ def bench_shield_cmd(
     seed: int = typer.Option(0),
 ) -> None:
     """Distillation and shield: seconds to distil+verify, reach calls, intervention rate, unsafe steps, µs/step."""
-    from velm.shield.bench import bench_shield, format_table
+    from velm.bench.shield import bench_shield, format_table
 
     try:
         rows = bench_shield(benchmarks or None, episodes, seed)

@@ -1,4 +1,4 @@
-"""Reachability benchmark: python benchmarks/reach.py [--names pendulum acc ...] [--orders 3 4 5].
+"""Reachability measurements: python bench/reach.py [--names pendulum acc ...] [--orders 3 4 5].
 
 Prints, per benchmark and Taylor-model order, ms per unbatched call, ms per controller in a batch of 21,
 and enclosure / Monte-Carlo hull width ratios at 25/50/100 % of the horizon (true dynamics, LQR controller).
@@ -12,7 +12,7 @@ import os
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-from velm.reach.bench import bench_rows, format_table  # noqa: E402
+from velm.bench.reach import bench_rows, format_table  # noqa: E402
 
 
 def main() -> None:

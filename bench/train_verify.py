@@ -1,6 +1,6 @@
 """Does the real pipeline verify in its first velm epoch? Quick preset, tiny budgets, one benchmark at a time.
 
-    OMP_NUM_THREADS=1 python benchmarks/train_verify.py --benchmarks pendulum,acc [--distill max_iters=10]
+    OMP_NUM_THREADS=1 python bench/train_verify.py --benchmarks pendulum,acc [--distill max_iters=10]
 Prints per epoch: verification status, shield (distil+verify) seconds, and the intervention rate.
 """
 

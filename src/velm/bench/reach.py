@@ -1,4 +1,4 @@
-"""The reachability benchmark: speed and tightness on the ten benchmarks' true dynamics.
+"""Reachability measurements: speed and tightness on the ten benchmarks' true dynamics.
 
 ``bench_rows()`` returns one row per (benchmark, order): milliseconds per unbatched call, per controller in
 a batch of 21 perturbed controllers, and the enclosure / Monte-Carlo-hull width ratio (largest over the
@@ -17,7 +17,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from velm.reach.cases import benchmark_case, sample_initial, simulate
+from velm.bench.cases import benchmark_case, sample_initial, simulate
 from velm.reach.engine import reach, reach_batch
 
 __all__ = ["bench_rows", "format_table", "TARGET_MS"]

@@ -1,7 +1,7 @@
 """Reachability test cases from the benchmark cards: true dynamics, an LQR controller, Monte-Carlo runs.
 
-Used by the reach tests and ``benchmarks/reach.py``. The simulation is vectorised double arithmetic: it can
-only falsify an enclosure, never prove one.
+Used by the reach tests and ``velm bench reach`` (bench/reach.py). The simulation is vectorised double
+arithmetic: it can only falsify an enclosure, never prove one.
 """
 
 from __future__ import annotations

@@ -1,8 +1,8 @@
-"""Model-learning benchmark: seconds to fit, held-out NRMSE, eps, delta_M, size, 50-step open-loop error.
+"""Model-learning measurements: seconds to fit, held-out NRMSE, eps, delta_M, size, 50-step open-loop error.
 
-    OMP_NUM_THREADS=1 python benchmarks/model.py                      # all ten benchmarks, both backends
-    OMP_NUM_THREADS=1 python benchmarks/model.py --backend sparse pendulum cartpole
-    OMP_NUM_THREADS=1 python benchmarks/model.py --operon-preset test  # the quick operon settings
+    OMP_NUM_THREADS=1 python bench/model.py                      # all ten benchmarks, both backends
+    OMP_NUM_THREADS=1 python bench/model.py --backend sparse pendulum cartpole
+    OMP_NUM_THREADS=1 python bench/model.py --operon-preset test  # the quick operon settings
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import argparse
 import json
 import sys
 
-from velm.model.bench import bench_rows, format_rows
+from velm.bench.model import bench_rows, format_rows
 from velm.model.config import LearnConfig, OperonConfig
 
 

@@ -1,4 +1,4 @@
-"""The model-learning benchmark (``velm bench model``, benchmarks/model.py): rows per benchmark and backend."""
+"""Model-learning measurements (``velm bench model``, bench/model.py): rows per benchmark and backend."""
 
 from __future__ import annotations
 

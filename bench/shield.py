@@ -1,6 +1,6 @@
-"""Benchmark: distil + verify + shield real episodes (velm.shield.bench). Prints a markdown table.
+"""Shield measurements: distil + verify + shield real episodes (velm.bench.shield). Prints a markdown table.
 
-    OMP_NUM_THREADS=1 python benchmarks/shield.py --benchmarks pendulum,cartpole --episodes 100
+    OMP_NUM_THREADS=1 python bench/shield.py --benchmarks pendulum,cartpole --episodes 100
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import os
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-from velm.shield.bench import bench_shield, format_table  # noqa: E402
+from velm.bench.shield import bench_shield, format_table  # noqa: E402
 
 
 def main() -> None:

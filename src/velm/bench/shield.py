@@ -151,7 +151,7 @@ def bench_shield(names: Sequence[str] | None = None, episodes: int = 100, seed: 
     intervention rate / unsafe steps when the same sets shield a uniformly random pi_NN."""
     import velm.benchmarks as vb
     from velm.control.distill import approximate_card
-    from velm.reach.cases import benchmark_case
+    from velm.bench.cases import benchmark_case
     from velm.reach.engine import reach
     from velm.shield.shield import Shield
     warm = benchmark_case("pendulum")  # load the compiled reachability kernels before any timing
