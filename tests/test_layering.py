@@ -165,3 +165,20 @@ def test_low_modules_load_no_rl_stack(module):
     else:
         above = sorted({package_of(m) for m in velm_modules if LEVEL[package_of(m)] > LEVEL[package_of(module)]})
         assert above == [], f"import {module} loads higher packages {above}"
+
+
+def test_the_facade_loads_on_use_and_gymnasium_ids_stay_registered():
+    code = (
+        "import velm, sys\n"
+        "env = velm.make('pendulum', horizon=5)\n"
+        "import gymnasium\n"
+        "print(env.unwrapped.card.horizon, gymnasium.make('velm/CartPole-v0').unwrapped.card.name,\n"
+        "      callable(velm.train), velm.train.TrainConfig.__name__, velm.reach.reach.__name__)\n"
+    )
+    assert _run_fresh(code).split() == ["5", "cartpole", "True", "TrainConfig", "reach"]
+    assert _run_fresh("import gymnasium, velm\nprint(gymnasium.make('velm/Pendulum-v0').unwrapped.card.name)"
+                      ).strip() == "pendulum"  # Gymnasium loaded first: import velm registers the ids
+    assert _run_fresh("import gymnasium\nprint(gymnasium.make('velm.benchmarks:velm/LALO-v0').unwrapped.card.name)"
+                      ).strip() == "lalo"
+    with pytest.raises(AttributeError, match="no attribute 'nothing'"):
+        velm.nothing  # noqa: B018
