@@ -17,7 +17,7 @@ import numpy as np
 import sympy
 
 from velm.errors import ModelError
-from velm.expr import expr_to_text, parse_arith
+from velm.expr import expr_to_text, parse_arith, symbol
 from velm.model.config import SparseConfig
 from velm.model.data import split
 from velm.model.metrics import nrmse
@@ -35,13 +35,12 @@ class LearnedReward:
 
     def __init__(self, state_names: tuple[str, ...], action_names: tuple[str, ...], expr: sympy.Expr,
                  meta: dict | None = None):
-        from velm.benchmarks.compiled import compile_exprs
-
         self.state_names = tuple(state_names)
         self.action_names = tuple(action_names)
         self.expr = expr
         self.meta = dict(meta or {})
-        self._fn = compile_exprs([expr], [*self.state_names, *self.action_names])
+        syms = [symbol(n) for n in (*self.state_names, *self.action_names)]
+        self._fn = sympy.lambdify(syms, [expr], modules="numpy", cse=True)
 
     def reset(self, batch_shape: tuple[int, ...] = (), mask: np.ndarray | None = None) -> None:
         """Nothing to reset (the learned reward has no per-episode flags)."""
