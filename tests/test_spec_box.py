@@ -11,7 +11,8 @@ from hypothesis import strategies as st
 
 from velm.errors import SpecError
 from velm.expr import symbol
-from velm.spec import _rounding as R
+from velm import rounding as R
+from velm.spec._compile import _constant
 from velm.spec import parse
 
 NAMES = ["x", "y", "z"]
@@ -126,7 +127,7 @@ def test_exact_operations_are_not_widened():
 def test_rounding_of_an_inexact_coefficient_times_a_state():
     # the double above 1/10 times this x rounds to below the exact (1/10)*x: the bound must still cover it
     x = 0.7326614361869503
-    _near, _lo, c_hi = R.rational_enclosure(Fraction(1, 10))
+    _near, _lo, c_hi = _constant(Fraction(1, 10))
     assert Fraction(c_hi * x) < Fraction(1, 10) * Fraction(x)
     for text, g_exact in (("0.1*x <= 0", Fraction(1, 10) * Fraction(x)),
                           ("0.1*x + 0.1*y <= 0", Fraction(1, 5) * Fraction(x))):
@@ -138,7 +139,7 @@ def test_rational_enclosure():
     for text in ["1/10", "1/3", "-2/7", "5", "1/1024"]:
         p, q = text.split("/") if "/" in text else (text, "1")
         value = Fraction(int(p), int(q))
-        near, lo, hi = R.rational_enclosure(value)
+        near, lo, hi = _constant(value)
         assert Fraction(lo) <= value <= Fraction(hi) and lo <= near <= hi
         assert near == float(value)
         assert (lo == hi) == (Fraction(near) == value)

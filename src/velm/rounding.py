@@ -129,3 +129,97 @@ def enclose_rational(value: Fraction) -> tuple[float, float]:
     if exact < value:
         return f, up(f)
     return down(f), f
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Tightest directed rounding of + and * (error-free transformations), for the box bounds of velm.spec.
+#
+# ``add_up(a, b)`` is the smallest double >= a + b, and ``mul_up`` the smallest double >= a * b where TwoProduct
+# is exact (elsewhere the double above the nearest, assumption 1); both are also >= the round-to-nearest result of
+# the same operation, so a bound built from them dominates the exact and the computed value alike. NaN bounds
+# widen to the whole line. Callers run them under ``np.errstate(all="ignore")``.
+
+__all__ += ["VELTKAMP_SPLIT", "TWO_PRODUCT_MIN", "TWO_PRODUCT_MAX_FACTOR", "TWO_PRODUCT_MAX_PRODUCT", "nan_to_up",
+            "nan_to_down", "add_up", "add_down", "mul_up", "mul_down"]
+
+#: Veltkamp's splitter 2^27 + 1 for binary64 (53 = 2 * 27 - 1 significand bits)
+VELTKAMP_SPLIT = 134217729.0
+#: TwoProduct is exact for |a|, |b|, |a b| >= TWO_PRODUCT_MIN: every partial product, down to |a b| 2^-106,
+#: is then a normal number
+TWO_PRODUCT_MIN = 2.0**-900
+#: TwoProduct is exact for |a|, |b| <= TWO_PRODUCT_MAX_FACTOR (the split ``VELTKAMP_SPLIT * a`` stays finite)
+TWO_PRODUCT_MAX_FACTOR = 2.0**995
+#: ... and for |a b| <= TWO_PRODUCT_MAX_PRODUCT (the partial products stay finite)
+TWO_PRODUCT_MAX_PRODUCT = 2.0**1000
+
+
+def nan_to_up(x: np.ndarray) -> np.ndarray:
+    """A NaN upper bound becomes +inf."""
+    return np.where(np.isnan(x), math.inf, x)
+
+
+def nan_to_down(x: np.ndarray) -> np.ndarray:
+    """A NaN lower bound becomes -inf."""
+    return np.where(np.isnan(x), -math.inf, x)
+
+
+def _finite_overflow(a: np.ndarray, b: np.ndarray, r: np.ndarray, sign: float) -> np.ndarray:
+    """Where finite a, b rounded to ``sign * inf`` against the rounding direction, use the largest double."""
+    bad = (r == sign * math.inf) & np.isfinite(a) & np.isfinite(b)
+    return np.where(bad, sign * FLOAT_MAX, r)
+
+
+def _two_sum_error(a: np.ndarray, b: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Knuth's TwoSum: the exact rounding error ``(a + b) - s`` (NaN when an operand or ``s`` is infinite)."""
+    bb = s - a
+    return (a - (s - bb)) + (b - bb)
+
+
+def _two_product_error(a: np.ndarray, b: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Dekker's TwoProduct: the exact error ``a*b - p``, or NaN outside the range where it is exact."""
+    ca = VELTKAMP_SPLIT * a
+    a_hi = ca - (ca - a)
+    a_lo = a - a_hi
+    cb = VELTKAMP_SPLIT * b
+    b_hi = cb - (cb - b)
+    b_lo = b - b_hi
+    err = a_lo * b_lo - (((p - a_hi * b_hi) - a_lo * b_hi) - a_hi * b_lo)
+    aa, ab, ap = np.abs(a), np.abs(b), np.abs(p)
+    safe = ((aa >= TWO_PRODUCT_MIN) & (aa <= TWO_PRODUCT_MAX_FACTOR) & (ab >= TWO_PRODUCT_MIN)
+            & (ab <= TWO_PRODUCT_MAX_FACTOR) & (ap >= TWO_PRODUCT_MIN) & (ap <= TWO_PRODUCT_MAX_PRODUCT))
+    return np.where(safe, err, np.nan)
+
+
+def add_up(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Smallest double >= a + b when the sum is finite (exact sums stay exact); NaN -> +inf."""
+    s = a + b
+    err = _two_sum_error(a, b, s)
+    return _finite_overflow(a, b, nan_to_up(np.where(err > 0, next_up(s), s)), -1.0)
+
+
+def add_down(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Largest double <= a + b when the sum is finite (exact sums stay exact); NaN -> -inf."""
+    s = a + b
+    err = _two_sum_error(a, b, s)
+    return _finite_overflow(a, b, nan_to_down(np.where(err < 0, next_down(s), s)), 1.0)
+
+
+def _exact_product(a: np.ndarray, b: np.ndarray, err: np.ndarray) -> np.ndarray:
+    return (a == 0) | (b == 0) | (np.abs(a) == 1) | (np.abs(b) == 1) | (err == 0)
+
+
+def mul_up(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Smallest double >= a * b where TwoProduct is exact (exact products stay exact); elsewhere the double
+    above the nearest; NaN -> +inf."""
+    p = a * b
+    err = _two_product_error(a, b, p)
+    keep = _exact_product(a, b, err) | (err < 0)
+    return _finite_overflow(a, b, nan_to_up(np.where(keep, p, next_up(p))), -1.0)
+
+
+def mul_down(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Largest double <= a * b where TwoProduct is exact; elsewhere the double below the nearest; NaN -> -inf."""
+    p = a * b
+    err = _two_product_error(a, b, p)
+    keep = _exact_product(a, b, err) | (err > 0)
+    return _finite_overflow(a, b, nan_to_down(np.where(keep, p, next_down(p))), 1.0)

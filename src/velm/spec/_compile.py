@@ -1,7 +1,8 @@
 """Compile an atom's function g once into vectorised numpy evaluators: a point evaluator and a box bound.
 
 Both evaluators run the *same* sequence of operations, the point one in round-to-nearest doubles and the
-box one in outward-rounded interval arithmetic (:mod:`._rounding`). By induction over that sequence the
+box one in interval arithmetic with the tightest directed rounding of :mod:`velm.rounding` (``add_up``,
+``mul_up`` ...: each bound is >= both the exact result and the round-to-nearest one). By induction over that sequence the
 interval of every intermediate contains both its exact real value (for any real state in the box, with the
 exact rational constants) and its computed double value (for any double state in the box). So the box upper
 bound dominates the exact g and the g that :meth:`Spec.holds` / :meth:`Spec.loss` compute.
@@ -19,7 +20,8 @@ from typing import Callable, Sequence
 import numpy as np
 import sympy
 
-from velm.spec import _rounding as R
+from velm.rounding import (add_down, add_up, enclose_rational, mul_down, mul_up, nan_to_down, nan_to_up,
+                           next_up)
 
 PointFn = Callable[[np.ndarray], np.ndarray]
 BoxFn = Callable[[np.ndarray, np.ndarray], "tuple[np.ndarray, np.ndarray]"]
@@ -29,14 +31,22 @@ def _fraction(r: sympy.Rational) -> Fraction:
     return Fraction(int(r.p), int(r.q))
 
 
+def _constant(value: Fraction) -> tuple[float, float, float]:
+    """``(nearest, lo, hi)``: the nearest double of ``value`` (what the point evaluator uses) and the tightest
+    doubles ``lo <= value <= hi``. Raises OverflowError when ``value`` is beyond the double range."""
+    nearest = float(value)  # correctly rounded; raises OverflowError when it would round to infinity
+    lo, hi = enclose_rational(value)
+    return nearest, lo, hi
+
+
 # ------------------------------------------------------------------------------------------- linear
 def compile_linear(coeffs: Sequence[Fraction], const: Fraction) -> tuple[PointFn, Callable[[np.ndarray, np.ndarray], np.ndarray]]:
     """Point evaluator and box *upper bound* of g(s) = coeffs·s + const (exact rationals in)."""
     terms = []  # (index, nearest, lo, hi)
     for i, c in enumerate(coeffs):
         if c != 0:
-            terms.append((i, *R.rational_enclosure(c)))
-    k_near, _k_lo, k_hi = R.rational_enclosure(const)
+            terms.append((i, *_constant(c)))
+    k_near, _k_lo, k_hi = _constant(const)
 
     def point(S: np.ndarray) -> np.ndarray:
         g = None
@@ -56,17 +66,17 @@ def compile_linear(coeffs: Sequence[Fraction], const: Fraction) -> tuple[PointFn
                 elif c == -1.0:
                     t = -lo[..., i]
                 elif c > 0:
-                    t = R.mul_up(hi[..., i], c)
+                    t = mul_up(hi[..., i], c)
                 else:
-                    t = R.mul_up(lo[..., i], c)
+                    t = mul_up(lo[..., i], c)
             else:
                 cands = [lo[..., i] * c_lo, lo[..., i] * c_hi, hi[..., i] * c_lo, hi[..., i] * c_hi]
-                t = R.nan_to_up(R.up(np.maximum.reduce(cands)))
-            t = R.nan_to_up(t)
-            u = t if u is None else R.add_up(u, t)
+                t = nan_to_up(next_up(np.maximum.reduce(cands)))
+            t = nan_to_up(t)
+            u = t if u is None else add_up(u, t)
         if u is None:
             return np.full(np.broadcast_shapes(lo.shape, hi.shape)[:-1], k_hi)
-        return R.add_up(u, np.float64(k_hi)) if k_hi != 0 else u
+        return add_up(u, np.float64(k_hi)) if k_hi != 0 else u
 
     return point, upper
 
@@ -75,8 +85,8 @@ def compile_linear(coeffs: Sequence[Fraction], const: Fraction) -> tuple[PointFn
 def _interval_mul(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     (al, ah), (bl, bh) = a, b
     pairs = ((al, bl), (al, bh), (ah, bl), (ah, bh))
-    lo = np.minimum.reduce([R.mul_down(x, y) for x, y in pairs])
-    hi = np.maximum.reduce([R.mul_up(x, y) for x, y in pairs])
+    lo = np.minimum.reduce([mul_down(x, y) for x, y in pairs])
+    hi = np.maximum.reduce([mul_up(x, y) for x, y in pairs])
     return lo, hi
 
 
@@ -92,13 +102,13 @@ def _interval_pow(a: tuple[np.ndarray, np.ndarray], k: int) -> tuple[np.ndarray,
     lo, hi = a
     alo, ahi = np.abs(lo), np.abs(hi)
     if k % 2 == 0:
-        upper = _chain(np.maximum(alo, ahi), k, R.mul_up)
+        upper = _chain(np.maximum(alo, ahi), k, mul_up)
         inner = np.where(lo > 0, alo, np.where(hi < 0, ahi, 0.0))
-        lower = np.maximum(_chain(inner, k, R.mul_down), 0.0)
-        return R.nan_to_down(lower), R.nan_to_up(upper)
-    upper = np.where(hi >= 0, _chain(ahi, k, R.mul_up), -_chain(ahi, k, R.mul_down))
-    lower = np.where(lo >= 0, _chain(alo, k, R.mul_down), -_chain(alo, k, R.mul_up))
-    return R.nan_to_down(lower), R.nan_to_up(upper)
+        lower = np.maximum(_chain(inner, k, mul_down), 0.0)
+        return nan_to_down(lower), nan_to_up(upper)
+    upper = np.where(hi >= 0, _chain(ahi, k, mul_up), -_chain(ahi, k, mul_down))
+    lower = np.where(lo >= 0, _chain(alo, k, mul_down), -_chain(alo, k, mul_up))
+    return nan_to_down(lower), nan_to_up(upper)
 
 
 def compile_poly(expr: sympy.Expr, index: dict[sympy.Symbol, int]) -> tuple[PointFn, BoxFn]:
@@ -107,7 +117,7 @@ def compile_poly(expr: sympy.Expr, index: dict[sympy.Symbol, int]) -> tuple[Poin
         i = index[expr]
         return (lambda S: S[..., i]), (lambda lo, hi: (lo[..., i], hi[..., i]))
     if expr.is_Rational:
-        near, c_lo, c_hi = R.rational_enclosure(_fraction(expr))
+        near, c_lo, c_hi = _constant(_fraction(expr))
         return (lambda S: np.float64(near)), (lambda lo, hi: (np.float64(c_lo), np.float64(c_hi)))
     if expr.is_Add or expr.is_Mul:
         parts = [compile_poly(a, index) for a in expr.args]
@@ -126,7 +136,7 @@ def compile_poly(expr: sympy.Expr, index: dict[sympy.Symbol, int]) -> tuple[Poin
             v = parts[0][1](lo, hi)
             for _, b in parts[1:]:
                 w = b(lo, hi)
-                v = (R.add_down(v[0], w[0]), R.add_up(v[1], w[1])) if is_add else _interval_mul(v, w)
+                v = (add_down(v[0], w[0]), add_up(v[1], w[1])) if is_add else _interval_mul(v, w)
             return (-v[1], -v[0]) if neg_one else v
 
         return point, box
