@@ -11,7 +11,8 @@ from hypothesis import strategies as st
 
 import velm.benchmarks as vb
 from velm.model import SymbolicModel
-from velm.shield.pointeval import PointEnclosure, enclose_rational
+from velm.rounding import enclose_rational
+from velm.shield.pointeval import PointEnclosure
 
 flint.ctx.prec = 200
 

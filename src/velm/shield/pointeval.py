@@ -2,10 +2,27 @@
 
 Each next-state expression is compiled once into a straight-line program over interval registers (shared
 sub-expressions are computed once). Two interpreters run it: a scalar one on Python floats (one state, a few
-tens of microseconds) and a vectorised numpy one (a batch of states). Every operation rounds outward
-(``nextafter`` after each correctly rounded IEEE operation; libm functions get a margin of several ulps and are
-clamped to their range), so the true real-number value of f at the given point lies inside the result.
-Exact rational constants are enclosed by the two doubles around them.
+microseconds) and a vectorised numpy one (a batch of states). The true real-number value of f at the given
+point lies inside the result; the rule of each operation, with the assumptions of :mod:`velm.rounding`:
+
+- ``+``, ``*``, ``1/x``, ``sqrt``, integer powers (repeated ``*``): correctly rounded (assumption 1), so
+  :func:`~velm.rounding.down` / :func:`~velm.rounding.up` of the nearest result bound the exact one.
+- ``exp``, ``tanh``, ``log`` (monotone): :func:`~velm.rounding.libm_lo` of f(lo) and
+  :func:`~velm.rounding.libm_hi` of f(hi), i.e. ``LIBM_REL |v| + TINY`` and one ulp outward (assumption 2, the
+  same ``LIBM_ULPS`` for ``math`` and numpy's SIMD kernels), clamped to the function's range.
+- ``sin``, ``cos`` on [a, b]: |sin x - sin a| <= b - a, so the libm enclosure of sin(a) widened by
+  ``up(b - a)``; [-1, 1] when the width is >= 6 or an endpoint is beyond ``TRIG_MAX`` (assumption 2).
+- ``abs``, ``min``, ``max``: exact on doubles.
+- constants: exact rationals and sympy Floats by :func:`~velm.rounding.enclose_rational` (the two doubles around
+  them); other constants (pi, sqrt(2), ...) from 60 significant digits, widened by one more double each side
+  (the 60-digit error is far below one ulp).
+
+Why not the reach engine's compiled :class:`velm.reach.program.Program`: the shield runs one point per step and
+must stay within tens of microseconds. The reach program runs on numpy :class:`velm.interval.Interval` objects
+(``run_interval``), which for a single point costs 17-30x more than this scalar interpreter (measured: pendulum
+91 vs 5 µs, cartpole 459 vs 23 µs per point), and its op set (+ - * /, integer powers, sin, cos, exp) lacks the
+``sqrt``, ``tanh``, ``log``, ``abs``, ``min`` and ``max`` that a shielded model may contain. What the two share is
+the rounding core: every enclosure rule here is written with :mod:`velm.rounding`'s helpers.
 """
 
 from __future__ import annotations
@@ -18,32 +35,15 @@ import numpy as np
 import sympy
 
 from velm.errors import ExpressionError
+from velm.rounding import (TRIG_MAX, down, enclose_rational, libm_hi, libm_lo, next_down, next_up, up, widen_hi,
+                           widen_lo)
 
-__all__ = ["PointEnclosure", "enclose_rational"]
+__all__ = ["PointEnclosure"]
 
 _INF = math.inf
-_U = 2.0 ** -52          # unit roundoff (relative spacing of doubles)
-_TINY = 2.0 ** -1022     # absolute slack for results near zero
-_LIBM_ULPS = 8.0         # margin for math.sin/cos/exp/log/tanh (glibc: <= 1 ulp)
-_NUMPY_ULPS = 64.0       # margin for numpy's (possibly SIMD) transcendental kernels
-_TRIG_MAX = 2.0 ** 20
-
-_down = lambda x: math.nextafter(x, -_INF)  # noqa: E731
-_up = lambda x: math.nextafter(x, _INF)  # noqa: E731
-
-
-def enclose_rational(q: Fraction) -> tuple[float, float]:
-    """The tightest pair of doubles (lo, hi) with lo <= q <= hi."""
-    try:
-        f = q.numerator / q.denominator  # correctly rounded
-    except OverflowError:
-        return (-_INF, -1.7976931348623157e308) if q < 0 else (1.7976931348623157e308, _INF)
-    ff = Fraction(f)
-    if ff == q:
-        return f, f
-    if ff < q:
-        return f, _up(f)
-    return _down(f), f
+#: from this argument width on, sin and cos get [-1, 1] directly (the Lipschitz bound v +- width is no tighter
+#: beyond width 2; either bound is sound)
+_TRIG_FULL_WIDTH = 6.0
 
 
 def _const_of(e: sympy.Expr) -> tuple[float, float] | None:
@@ -59,7 +59,7 @@ def _const_of(e: sympy.Expr) -> tuple[float, float] | None:
             raise ExpressionError(f"constant {e} is not real")
         q = Fraction(str(sympy.Rational(v)))
         lo, hi = enclose_rational(q)
-        return _down(lo), _up(hi)
+        return down(lo), up(hi)
     return None
 
 
@@ -147,9 +147,6 @@ class _Program:
 
 # ---------------------------------------------------------------------- scalar interval kernels
 
-_nextafter = math.nextafter
-
-
 def _s_mul(a, b, c, d):
     if a >= 0.0 and c >= 0.0:  # the common case of positive intervals: no min/max needed
         lo, hi = a * c, b * d
@@ -158,14 +155,14 @@ def _s_mul(a, b, c, d):
         lo, hi = min(p), max(p)
     if lo != lo or hi != hi:  # nan from 0 * inf
         return -_INF, _INF
-    return _nextafter(lo, -_INF), _nextafter(hi, _INF)
+    return down(lo), up(hi)
 
 
 def _s_pow_nonneg(a: float, b: float, k: int):
     lo, hi = a, b
     for _ in range(k - 1):
-        lo = _down(lo * a)
-        hi = _up(hi * b)
+        lo = down(lo * a)
+        hi = up(hi * b)
     return max(lo, 0.0), hi
 
 
@@ -191,12 +188,11 @@ def _s_pow(a, b, k):
 
 
 def _s_trig(fn, a, b):
-    if not (math.isfinite(a) and math.isfinite(b)) or b - a >= 6.0:
+    if not (abs(a) <= TRIG_MAX and abs(b) <= TRIG_MAX) or b - a >= _TRIG_FULL_WIDTH:
         return -1.0, 1.0
     v = fn(a)
-    w = _up(b - a)  # |sin x - sin a| <= |x - a| <= b - a
-    err = _LIBM_ULPS * _U * abs(v) + _TINY
-    return max(-1.0, _down(_down(v - w) - err)), min(1.0, _up(_up(v + w) + err))
+    w = up(b - a)  # |sin x - sin a| <= |x - a| <= b - a
+    return max(-1.0, down(libm_lo(v) - w)), min(1.0, up(libm_hi(v) + w))
 
 
 def _s_mono(fn, a, b, lo_clamp=-_INF, hi_clamp=_INF):
@@ -208,9 +204,7 @@ def _s_mono(fn, a, b, lo_clamp=-_INF, hi_clamp=_INF):
         vb = fn(b)
     except (OverflowError, ValueError):
         vb = _INF
-    lo = _down(va - (_LIBM_ULPS * _U * abs(va) + _TINY)) if math.isfinite(va) else va
-    hi = _up(vb + (_LIBM_ULPS * _U * abs(vb) + _TINY)) if math.isfinite(vb) else vb
-    return max(lo, lo_clamp), min(hi, hi_clamp)
+    return max(libm_lo(va), lo_clamp), min(libm_hi(vb), hi_clamp)
 
 
 def _scalar_kernel(op: str, dest: int, args: tuple) -> Callable[[list, list], None]:
@@ -219,8 +213,8 @@ def _scalar_kernel(op: str, dest: int, args: tuple) -> Callable[[list, list], No
         i, j = args
 
         def add(L, U):
-            L[dest] = _nextafter(L[i] + L[j], -_INF)
-            U[dest] = _nextafter(U[i] + U[j], _INF)
+            L[dest] = down(L[i] + L[j])
+            U[dest] = up(U[i] + U[j])
         return add
     if op == "mul":
         i, j = args
@@ -238,7 +232,7 @@ def _scalar_step(op, args, L, U):
     """Compute one instruction on scalar registers; returns (lo, hi)."""
     if op == "add":
         i, j = args
-        return _down(L[i] + L[j]), _up(U[i] + U[j])
+        return down(L[i] + L[j]), up(U[i] + U[j])
     if op == "mul":
         i, j = args
         return _s_mul(L[i], U[i], L[j], U[j])
@@ -249,14 +243,14 @@ def _scalar_step(op, args, L, U):
         (i,) = args
         a, b = L[i], U[i]
         if a > 0 or b < 0:
-            return _down(1.0 / b), _up(1.0 / a)
+            return down(1.0 / b), up(1.0 / a)
         return -_INF, _INF
     if op == "sqrt":
         (i,) = args
         a, b = L[i], U[i]
         if b < 0 or b != b:
             return -_INF, _INF  # not real anywhere: no information (the test F in B then fails)
-        return (_down(math.sqrt(a)) if a > 0 else 0.0), _up(math.sqrt(b)) if b < _INF else _INF
+        return (down(math.sqrt(a)) if a > 0 else 0.0), up(math.sqrt(b)) if b < _INF else _INF
     if op == "sin":
         (i,) = args
         return _s_trig(math.sin, L[i], U[i])
@@ -293,20 +287,12 @@ def _scalar_step(op, args, L, U):
 
 # ---------------------------------------------------------------------- vector interval kernels
 
-def _v_down(x):
-    return np.nextafter(x, -np.inf)
-
-
-def _v_up(x):
-    return np.nextafter(x, np.inf)
-
-
 def _v_mul(a, b, c, d):
     with np.errstate(invalid="ignore", over="ignore"):
         p = np.stack([a * c, a * d, b * c, b * d])
     lo, hi = p.min(axis=0), p.max(axis=0)
     bad = np.isnan(lo) | np.isnan(hi)
-    lo, hi = _v_down(lo), _v_up(hi)
+    lo, hi = next_down(lo), next_up(hi)
     return np.where(bad, -np.inf, lo), np.where(bad, np.inf, hi)
 
 
@@ -314,8 +300,8 @@ def _v_pow_nonneg(a, b, k):
     lo, hi = a, b
     with np.errstate(over="ignore"):
         for _ in range(k - 1):
-            lo = _v_down(lo * a)
-            hi = _v_up(hi * b)
+            lo = next_down(lo * a)
+            hi = next_up(hi * b)
     return np.maximum(lo, 0.0), hi
 
 
@@ -333,20 +319,16 @@ def _v_pow(a, b, k):
 def _v_trig(fn, a, b):
     with np.errstate(invalid="ignore"):
         v = fn(a)
-        w = _v_up(b - a)
-        err = _NUMPY_ULPS * _U * np.abs(v) + _TINY
-        lo = np.maximum(-1.0, _v_down(_v_down(v - w) - err))
-        hi = np.minimum(1.0, _v_up(_v_up(v + w) + err))
-    # beyond 2**20 do not trust a SIMD kernel's argument reduction
-    wide = ~(np.abs(a) <= _TRIG_MAX) | ~(np.abs(b) <= _TRIG_MAX) | ~(b - a < 6.0)
+        w = next_up(b - a)
+        lo = np.maximum(-1.0, next_down(widen_lo(v) - w))
+        hi = np.minimum(1.0, next_up(widen_hi(v) + w))
+    wide = ~(np.abs(a) <= TRIG_MAX) | ~(np.abs(b) <= TRIG_MAX) | ~(b - a < _TRIG_FULL_WIDTH)
     return np.where(wide, -1.0, lo), np.where(wide, 1.0, hi)
 
 
 def _v_mono(fn, a, b, lo_clamp=-np.inf, hi_clamp=np.inf):
     with np.errstate(all="ignore"):
-        va, vb = fn(a), fn(b)
-        lo = _v_down(va - (_NUMPY_ULPS * _U * np.abs(va) + _TINY))
-        hi = _v_up(vb + (_NUMPY_ULPS * _U * np.abs(vb) + _TINY))
+        lo, hi = widen_lo(fn(a)), widen_hi(fn(b))
     lo = np.where(np.isnan(lo), -np.inf, lo)
     hi = np.where(np.isnan(hi), np.inf, hi)
     return np.maximum(lo, lo_clamp), np.minimum(hi, hi_clamp)
@@ -356,7 +338,7 @@ def _vector_step(op, args, L, U):
     if op == "add":
         i, j = args
         with np.errstate(invalid="ignore"):
-            lo, hi = _v_down(L[i] + L[j]), _v_up(U[i] + U[j])
+            lo, hi = next_down(L[i] + L[j]), next_up(U[i] + U[j])
         return np.where(np.isnan(lo), -np.inf, lo), np.where(np.isnan(hi), np.inf, hi)
     if op == "mul":
         i, j = args
@@ -369,14 +351,14 @@ def _vector_step(op, args, L, U):
         a, b = L[i], U[i]
         ok = (a > 0) | (b < 0)
         with np.errstate(divide="ignore", invalid="ignore"):
-            lo, hi = _v_down(1.0 / b), _v_up(1.0 / a)
+            lo, hi = next_down(1.0 / b), next_up(1.0 / a)
         return np.where(ok, lo, -np.inf), np.where(ok, hi, np.inf)
     if op == "sqrt":
         (i,) = args
         a, b = L[i], U[i]
         with np.errstate(invalid="ignore"):
-            lo = np.where(a > 0, _v_down(np.sqrt(np.maximum(a, 0.0))), 0.0)
-            hi = _v_up(np.sqrt(np.maximum(b, 0.0)))
+            lo = np.where(a > 0, next_down(np.sqrt(np.maximum(a, 0.0))), 0.0)
+            hi = next_up(np.sqrt(np.maximum(b, 0.0)))
         bad = ~(b >= 0)
         return np.where(bad, -np.inf, lo), np.where(bad, np.inf, hi)
     if op == "sin":
@@ -464,8 +446,8 @@ class PointEnclosure:
     def bounds(self, s: Sequence[float], a: Sequence[float]) -> tuple[list[float], list[float]]:
         """Sound bounds of F(s, a) for one state and action, as two lists of floats."""
         flo, fhi = self.enclose_f(s, a)
-        lo = [_down(x - e) if e else x for x, e in zip(flo, self.eps)]
-        hi = [_up(x + e) if e else x for x, e in zip(fhi, self.eps)]
+        lo = [down(x - e) if e else x for x, e in zip(flo, self.eps)]
+        hi = [up(x + e) if e else x for x, e in zip(fhi, self.eps)]
         lo = [-_INF if x != x else x for x in lo]
         hi = [_INF if x != x else x for x in hi]
         if self.clip is not None:
@@ -498,8 +480,8 @@ class PointEnclosure:
         fhi = np.stack([U[r] for r in self._outputs], axis=-1)
         eps = self._eps_arr
         with np.errstate(invalid="ignore"):
-            lo = np.where(eps > 0, _v_down(flo - eps), flo)
-            hi = np.where(eps > 0, _v_up(fhi + eps), fhi)
+            lo = np.where(eps > 0, next_down(flo - eps), flo)
+            hi = np.where(eps > 0, next_up(fhi + eps), fhi)
         lo = np.where(np.isnan(lo), -np.inf, lo)
         hi = np.where(np.isnan(hi), np.inf, hi)
         if self.clip is not None:
