@@ -13,7 +13,6 @@ between coordinates by interval matrix-vector products with outward rounding.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from fractions import Fraction
 
@@ -21,33 +20,53 @@ import numpy as np
 import sympy
 
 from velm.expr import symbol
+from velm.rounding import ETA_FLOOR, down, enclose_rational, gamma, next_down, next_up, up, up_factor
 
 __all__ = ["Coordinates", "identity_coordinates", "modal_coordinates", "interval_matvec", "interval_matvec_point",
            "closed_loop_matrix"]
 
-_U = 2.0 ** -52
 _SCALE = 2 ** 20
 
 
+def _radius_chain(n: int) -> int:
+    """Operations between the exact radius of :func:`interval_matvec` and its computed upper bound.
+
+    The radius ``Y = |M| r + Mr (|m| + r) + gamma(n) |M| |m|`` of n columns is a round-to-nearest chain of at most
+    n + 3 operations on non-negative numbers (a dot product of n terms is a chain of n, then ``|m| + r``, the
+    product by gamma(n) and the two sums of the three parts); one more for the half-width ``r = RN(max(hi - m,
+    m - lo))``, which is at least the exact half-width times (1 - U); two more for the product by the factor and
+    the addition of ``ETA_FLOOR`` in ``next_up(Y * up_factor(chain) + ETA_FLOOR)``."""
+    return n + 6
+
+
 def interval_matvec(M: np.ndarray, Mr: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Sound enclosure of {M' x : |M' - M| <= Mr, lo <= x <= hi} for x of shape (..., n); returns (lo, hi)."""
+    """Sound enclosure of {M' x : |M' - M| <= Mr, lo <= x <= hi} for x of shape (..., n); returns (lo, hi).
+
+    With m = RN(lo/2 + hi/2) and r = RN(max(hi - m, m - lo)), every such M' x lies within
+    ``|M| R + Mr (|m| + R)`` of M m, where R <= r / (1 - U) is the exact half-width; the computed centre RN(M m)
+    is within ``gamma(n) |M| |m|`` of M m (a dot product of n terms, any order). The computed radius
+    ``next_up(Y * up_factor(_radius_chain(n)) + ETA_FLOOR)`` is at least the sum of the two (the chain covers the
+    roundings of Y and R; ``ETA_FLOOR`` the at most 4n + 2 products that may underflow, each by ETA / 2), and the
+    endpoints are rounded outward."""
     lo = np.asarray(lo, dtype=float)
     hi = np.asarray(hi, dtype=float)
     m = lo / 2 + hi / 2
-    r = np.maximum(hi - m, m - lo)  # each side rounded; take the larger, then inflate below
+    r = np.maximum(hi - m, m - lo)
     n = M.shape[-1]
-    g = 4 * (n + 4) * _U
     centre = m @ M.T
     A = np.abs(M)
-    rad = (r @ A.T) + ((np.abs(m) + r) @ Mr.T) + g * (np.abs(m) @ A.T + r @ A.T + (np.abs(m) + r) @ Mr.T)
-    rad = np.nextafter(rad * (1 + g) + 2.0 ** -1022, np.inf)
-    return np.nextafter(centre - rad, -np.inf), np.nextafter(centre + rad, np.inf)
+    am = np.abs(m)
+    rad = (r @ A.T) + ((am + r) @ Mr.T) + gamma(n) * (am @ A.T)
+    rad = next_up(rad * up_factor(_radius_chain(n)) + ETA_FLOOR)
+    return next_down(centre - rad), next_up(centre + rad)
 
 
 def interval_matvec_point(T: list[list[float]], lo: list[float], hi: list[float]) -> tuple[list[float], list[float]]:
-    """Scalar (pure Python) form of :func:`interval_matvec` for one vector and an exact matrix T (lists)."""
+    """Scalar (pure Python) form of :func:`interval_matvec` for one vector and an exact matrix T (lists, Mr = 0);
+    the same bound, its radius ``|T| r + gamma(n) |T| |m|`` a shorter chain than the one allowed for."""
     n = len(lo)
-    g = 4 * (n + 4) * _U
+    g = gamma(n)
+    factor = up_factor(_radius_chain(n))
     m = [a / 2 + b / 2 for a, b in zip(lo, hi)]
     r = [max(b - c, c - a) for a, b, c in zip(lo, hi, m)]
     am = [abs(c) for c in m]
@@ -61,9 +80,9 @@ def interval_matvec_point(T: list[list[float]], lo: list[float], hi: list[float]
             at = abs(t)
             rad += at * rk
             mag += at * ak
-        rad = math.nextafter((rad + g * (mag + rad)) * (1 + g) + 2.0 ** -1022, math.inf)
-        out_lo.append(math.nextafter(c - rad, -math.inf))
-        out_hi.append(math.nextafter(c + rad, math.inf))
+        rad = up((rad + g * mag) * factor + ETA_FLOOR)
+        out_lo.append(down(c - rad))
+        out_hi.append(up(c + rad))
     return out_lo, out_hi
 
 
@@ -83,17 +102,19 @@ class Coordinates:
         return self.T.shape[0]
 
     def _tinv_enclosure(self) -> tuple[np.ndarray, np.ndarray]:
+        """T^-1 as midpoints and radii (M, Mr) with |T^-1 - M| <= Mr entrywise: each exact rational entry lies
+        in the tightest pair of doubles [lo, hi] around it, and Mr = next_up(max(hi - M, M - lo)) for the
+        rounded midpoint M (0 where the entry is a double)."""
         if not hasattr(self, "_tinv"):
             lo = np.empty((self.n, self.n))
             hi = np.empty((self.n, self.n))
             for i in range(self.n):
                 for j in range(self.n):
                     q = self.Tinv_exact[i, j]
-                    f = float(q)
-                    exact = Fraction(int(q.p), int(q.q))
-                    lo[i, j] = f if Fraction(f) <= exact else np.nextafter(f, -np.inf)
-                    hi[i, j] = f if Fraction(f) >= exact else np.nextafter(f, np.inf)
-            self._tinv = ((lo + hi) / 2, np.nextafter((hi - lo) / 2, np.inf) + 0.0)
+                    lo[i, j], hi[i, j] = enclose_rational(Fraction(int(q.p), int(q.q)))
+            mid = lo / 2 + hi / 2
+            rad = np.where(hi > lo, next_up(np.maximum(hi - mid, mid - lo)), 0.0)
+            self._tinv = (mid, rad)
         return self._tinv
 
     def to_z(self, boxes: np.ndarray) -> np.ndarray:
@@ -139,8 +160,7 @@ class Coordinates:
         fz = [e.xreplace(s_of_z) for e in model.exprs]
         Tq = [[sympy.Rational(Fraction(float(self.T[i, j]))) for j in range(n)] for i in range(n)]
         exprs = [sum(Tq[k][l] * fz[l] for l in range(n) if Tq[k][l] != 0) for k in range(n)]
-        raw = np.abs(self.T) @ np.asarray(model.eps, dtype=float)
-        eps = np.where(raw > 0, np.nextafter(raw * (1 + 4 * (n + 2) * _U), np.inf), 0.0)
+        eps = _transformed_eps(self.T, np.asarray(model.eps, dtype=float))
         zmodel = SymbolicModel(znames, model.action_names, exprs, eps,
                                meta={"coordinates": "z = T s", "T": self.T.tolist()})
         # the exact Jacobian, tied to these very expressions and symbols (velm.reach.engine.compile_model)
@@ -174,6 +194,17 @@ class Coordinates:
         if d.get("identity", False):
             return identity_coordinates(T.shape[0])
         return _from_dyadic(T)
+
+
+def _transformed_eps(T: np.ndarray, eps: np.ndarray) -> np.ndarray:
+    """An upper bound of |T| eps, and 0 exactly where it is 0: the dot product RN(|T| eps) of n non-negative
+    terms is a chain of n operations, two more for the product by the factor and the addition of ``ETA_FLOOR``
+    (which covers the n products that may underflow, each by ETA / 2), and the last addition is rounded up."""
+    n = T.shape[-1]
+    A = np.abs(T)
+    raw = A @ eps
+    noisy = (A @ (eps > 0).astype(float)) > 0
+    return np.where(noisy, next_up(raw * up_factor(n + 2) + ETA_FLOOR), 0.0)
 
 
 def _fresh_names(n: int, taken) -> list[str]:
