@@ -2,8 +2,8 @@
 
 Both evaluators run the *same* sequence of operations, the point one in round-to-nearest doubles and the
 box one in interval arithmetic with the tightest directed rounding of :mod:`velm.rounding` (``add_up``,
-``mul_up`` ...: each bound is >= both the exact result and the round-to-nearest one). By induction over that sequence the
-interval of every intermediate contains both its exact real value (for any real state in the box, with the
+``mul_up`` ...: each bound is >= both the exact result and the round-to-nearest one). By induction over that
+sequence the interval of every intermediate contains both its exact real value (for any real state in the box, with the
 exact rational constants) and its computed double value (for any double state in the box). So the box upper
 bound dominates the exact g and the g that :meth:`Spec.holds` / :meth:`Spec.loss` compute.
 
