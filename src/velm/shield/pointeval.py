@@ -16,11 +16,12 @@ point lies inside the result; the rule of each operation, with the assumptions o
 - constants: exact rationals and sympy Floats by :func:`~velm.rounding.enclose_rational` (the two doubles around
   them); other constants (pi, sqrt(2), ...) from 60 significant digits, widened by one more double each side
   (the 60-digit error is far below one ulp).
+- F = f + [-eps, eps]: ``down(lo - eps)``, ``up(hi + eps)``; a NaN bound becomes the whole line.
 
 Why not the reach engine's compiled :class:`velm.reach.program.Program`: the shield runs one point per step and
 must stay within tens of microseconds. The reach program runs on numpy :class:`velm.interval.Interval` objects
-(``run_interval``), which for a single point costs 17-30x more than this scalar interpreter (measured: pendulum
-91 vs 5 µs, cartpole 459 vs 23 µs per point), and its op set (+ - * /, integer powers, sin, cos, exp) lacks the
+(``run_interval``), which for a single point costs 17-30x more than this scalar interpreter (measured on the
+pendulum, obstacle, cartpole and lalo models), and its op set (+ - * /, integer powers, sin, cos, exp) lacks the
 ``sqrt``, ``tanh``, ``log``, ``abs``, ``min`` and ``max`` that a shielded model may contain. What the two share is
 the rounding core: every enclosure rule here is written with :mod:`velm.rounding`'s helpers.
 """
