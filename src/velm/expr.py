@@ -22,6 +22,7 @@ Grammar (lowest precedence first)::
 from __future__ import annotations
 
 import re
+import sys
 from dataclasses import dataclass
 from fractions import Fraction
 from typing import Callable, Iterable, Mapping, Sequence
@@ -45,6 +46,8 @@ __all__ = [
     "to_sympy",
     "FUNCTIONS",
     "check_names",
+    "check_finite",
+    "chain",
     "symbol",
     "expr_to_text",
 ]
@@ -69,6 +72,24 @@ FUNCTIONS: dict[str, Callable[..., sympy.Expr]] = {
 _ARITY = {"Abs": 1, "sin": 1, "cos": 1, "tan": 1, "exp": 1, "log": 1, "sqrt": 1, "abs": 1, "tanh": 1, "where": 3}
 _CONSTANTS = {"pi": sympy.pi, "E": sympy.E}
 _KEYWORDS = {"and", "or", "not"}
+
+#: the longest text the parser reads (characters)
+MAX_LENGTH = 100_000
+#: the deepest nesting of parentheses, function calls, signs, exponents and 'not'
+MAX_NESTING = 64
+#: the most arguments of one function call (min and max take any number)
+MAX_ARGUMENTS = 64
+#: the most digits of one number literal, and the largest exponent of one (1e-400 .. 1e400)
+MAX_LITERAL_DIGITS = 400
+#: the largest constant exponent of a non-constant base (x**64), and the most bits of an exact constant power
+MAX_EXPONENT = 64
+MAX_POWER_BITS = 1 << 16
+
+_DOUBLE_MAX = Fraction(sys.float_info.max)
+_DOUBLE_MAX_SYMPY = sympy.Rational(_DOUBLE_MAX.numerator)
+_OR, _AND, _NOT, _CMP = 1, 2, 3, 4
+_COMPARISONS = {"<=", "<", ">=", ">", "=="}
+_BINARY_LEVEL = {**{c: _CMP for c in _COMPARISONS}, "+": 5, "-": 5, "*": 6, "/": 6}
 
 _TOKEN = re.compile(
     r"""
@@ -172,11 +193,14 @@ def _tokenise(text: str, error: Callable[[str, int], Exception]) -> list[_Tok]:
 
 
 class _Parser:
+    """Precedence climbing: left-associative chains are loops, so only nesting recurses (a few frames a level)."""
+
     def __init__(self, text: str, error: Callable[[str, int], Exception]):
         self.text = text
         self.error = error
         self.toks = _tokenise(text, error)
         self.i = 0
+        self.depth = 0
 
     # helpers
     @property
@@ -198,66 +222,75 @@ class _Parser:
             raise self.error(f"expected {text!r}, found {found}", self.tok.pos)
         return self.take()
 
+    def nest(self, pos: int) -> None:
+        """Enter one level of nesting (parenthesis, call, sign, exponent, 'not'), refusing past the limit."""
+        self.depth += 1
+        if self.depth > MAX_NESTING:
+            raise self.error(
+                f"the expression is nested too deeply (at most {MAX_NESTING} levels of parentheses, "
+                "function calls, signs, exponents and 'not')", pos)
+
+    def unnest(self) -> None:
+        self.depth -= 1
+
     # grammar
     def parse_all(self) -> Node:
         if self.tok.kind == "end":
             raise self.error("empty expression", 0)
-        node = self.or_expr()
+        node = self.expr(0)
         if self.tok.kind != "end":
             raise self.error(f"unexpected {self.tok.text!r} after a complete expression", self.tok.pos)
         return node
 
-    def or_expr(self) -> Node:
-        first = self.and_expr()
-        items = [first]
-        while self.at("kw", "or"):
-            self.take()
-            items.append(self.and_expr())
-        return first if len(items) == 1 else BoolOp(first.pos, "or", tuple(items))
+    def _level(self) -> int | None:
+        """The binding level of the current token as a binary operator (None if it is not one)."""
+        t = self.tok
+        if t.kind == "kw":
+            return {"or": _OR, "and": _AND}.get(t.text)
+        if t.kind == "op":
+            return _BINARY_LEVEL.get(t.text)
+        return None
 
-    def and_expr(self) -> Node:
-        first = self.not_expr()
-        items = [first]
-        while self.at("kw", "and"):
-            self.take()
-            items.append(self.not_expr())
-        return first if len(items) == 1 else BoolOp(first.pos, "and", tuple(items))
+    def expr(self, min_level: int) -> Node:
+        """Everything that binds at least as tightly as ``min_level`` (the grammar's levels, see the module doc)."""
+        left = self.prefix(min_level)
+        while True:
+            level = self._level()
+            if level is None or level < min_level:
+                return left
+            if level in (_OR, _AND):
+                op = self.tok.text
+                items = [left]
+                while self.at("kw", op):
+                    self.take()
+                    items.append(self.expr(level + 1))
+                left = BoolOp(left.pos, op, tuple(items))
+            elif level == _CMP:
+                ops: list[str] = []
+                operands = [left]
+                while self.tok.kind == "op" and self.tok.text in _COMPARISONS:
+                    ops.append(self.take().text)
+                    operands.append(self.expr(_CMP + 1))
+                left = Compare(left.pos, tuple(ops), tuple(operands))
+            else:
+                t = self.take()
+                left = BinOp(t.pos, t.text, left, self.expr(level + 1))
 
-    def not_expr(self) -> Node:
-        if self.at("kw", "not"):
+    def prefix(self, min_level: int) -> Node:
+        if min_level <= _NOT and self.at("kw", "not"):
             t = self.take()
-            return Not(t.pos, self.not_expr())
-        return self.comparison()
-
-    def comparison(self) -> Node:
-        first = self.arith()
-        ops: list[str] = []
-        operands = [first]
-        while self.tok.kind == "op" and self.tok.text in {"<=", "<", ">=", ">", "=="}:
-            ops.append(self.take().text)
-            operands.append(self.arith())
-        if not ops:
-            return first
-        return Compare(first.pos, tuple(ops), tuple(operands))
-
-    def arith(self) -> Node:
-        node = self.term()
-        while self.tok.kind == "op" and self.tok.text in {"+", "-"}:
-            t = self.take()
-            node = BinOp(t.pos, t.text, node, self.term())
-        return node
-
-    def term(self) -> Node:
-        node = self.unary()
-        while self.tok.kind == "op" and self.tok.text in {"*", "/"}:
-            t = self.take()
-            node = BinOp(t.pos, t.text, node, self.unary())
-        return node
+            self.nest(t.pos)
+            node = Not(t.pos, self.expr(_NOT))
+            self.unnest()
+            return node
+        return self.unary()
 
     def unary(self) -> Node:
         if self.tok.kind == "op" and self.tok.text in {"-", "+"}:
             t = self.take()
+            self.nest(t.pos)
             operand = self.unary()
+            self.unnest()
             return Neg(t.pos, operand) if t.text == "-" else operand
         return self.power()
 
@@ -265,35 +298,60 @@ class _Parser:
         base = self.primary()
         if self.at("op", "**"):
             t = self.take()
-            return BinOp(t.pos, "**", base, self.unary())
+            self.nest(t.pos)
+            exponent = self.unary()
+            self.unnest()
+            return BinOp(t.pos, "**", base, exponent)
         return base
 
     def primary(self) -> Node:
         t = self.tok
         if t.kind == "num":
             self.take()
-            return Num(t.pos, Fraction(t.text), t.text)
+            return Num(t.pos, _literal(t.text, t.pos, self.error), t.text)
         if t.kind == "name":
             self.take()
             if self.at("op", "("):
-                self.take()
+                self.nest(self.take().pos)
                 args: list[Node] = []
                 if not self.at("op", ")"):
-                    args.append(self.or_expr())
+                    args.append(self.expr(0))
                     while self.at("op", ","):
                         self.take()
-                        args.append(self.or_expr())
+                        if len(args) >= MAX_ARGUMENTS:
+                            raise self.error(f"too many arguments (at most {MAX_ARGUMENTS})", self.tok.pos)
+                        args.append(self.expr(0))
                 self.expect("op", ")")
+                self.unnest()
                 return Call(t.pos, t.text, tuple(args))
             return Name(t.pos, t.text)
         if t.kind == "op" and t.text == "(":
-            self.take()
-            node = self.or_expr()
+            self.nest(self.take().pos)
+            node = self.expr(0)
             self.expect("op", ")")
+            self.unnest()
             return node
         if t.kind == "end":
             raise self.error("the expression ends too early", t.pos)
         raise self.error(f"unexpected {t.text!r}", t.pos)
+
+
+_LITERAL = re.compile(r"(?P<int>\d*)\.?(?P<frac>\d*)(?:[eE](?P<exp>[+-]?\d+))?\Z")
+
+
+def _literal(text: str, pos: int, error: Callable[[str, int], Exception]) -> Fraction:
+    """The exact value of a number literal, refusing ones too long or too large for double precision."""
+    m = _LITERAL.match(text)
+    digits = len(m.group("int")) + len(m.group("frac"))
+    if digits > MAX_LITERAL_DIGITS:
+        raise error(f"a number may have at most {MAX_LITERAL_DIGITS} digits, this one has {digits}", pos)
+    exp = m.group("exp")
+    if exp is not None and (len(exp.lstrip("+-")) > 6 or abs(int(exp)) > MAX_LITERAL_DIGITS):
+        raise error(f"the exponent of this number is out of range (at most {MAX_LITERAL_DIGITS} in magnitude)", pos)
+    value = Fraction(text)
+    if abs(value) > _DOUBLE_MAX:
+        raise error("this number is too large for double precision", pos)
+    return value
 
 
 def _expression_error(text: str) -> Callable[[str, int], Exception]:
@@ -314,6 +372,9 @@ def parse(text: str, *, for_spec: bool = False) -> Node:
     """Parse ``text`` into an AST (comparisons and connectives allowed). Raises with a caret at the error."""
     if not isinstance(text, str):
         raise (SpecError if for_spec else ExpressionError)(f"expected a string, got {type(text).__name__}")
+    if len(text) > MAX_LENGTH:
+        message = f"the text is too long ({len(text)} characters, at most {MAX_LENGTH})"
+        raise SpecError(message) if for_spec else ExpressionError(message)
     error = _spec_error(text) if for_spec else _expression_error(text)
     return _Parser(text, error).parse_all()
 
@@ -321,17 +382,52 @@ def parse(text: str, *, for_spec: bool = False) -> Node:
 def parse_arith(text: str, names: Iterable[str], *, extra_symbols: Mapping[str, sympy.Symbol] | None = None) -> sympy.Expr:
     """Parse an arithmetic expression over ``names`` into sympy, with exact rational constants.
 
-    Comparisons are only allowed inside ``where(cond, a, b)``.
+    Comparisons are only allowed inside ``where(cond, a, b)``. The result is checked with :func:`check_finite`.
     """
     node = parse(text)
     symbols = {n: symbol(n) for n in names}
     if extra_symbols:
         symbols.update(extra_symbols)
-    return to_sympy(node, symbols, text)
+    expr = to_sympy(node, symbols, text)
+    check_finite(expr, "the expression")
+    return expr
 
 
 def _number(value: Fraction) -> sympy.Expr:
     return sympy.Rational(value.numerator, value.denominator)
+
+
+def chain(node: Node, ops: frozenset[str] | set[str]) -> tuple[Node, list[BinOp]]:
+    """The left spine of a left-associative chain: its first operand and the BinOps above it, innermost first.
+
+    ``a - b + c`` is ``(a, [(a - b), ((a - b) + c)])``: walking it needs no recursion however long it is.
+    """
+    spine: list[BinOp] = []
+    while isinstance(node, BinOp) and node.op in ops:
+        spine.append(node)
+        node = node.left
+    spine.reverse()
+    return node, spine
+
+
+_SUM = frozenset({"+", "-"})
+_PRODUCT = frozenset({"*", "/"})
+
+
+def _power(base: sympy.Expr, exponent: sympy.Expr, fail: Callable[[str], Exception]) -> sympy.Expr:
+    """``base ** exponent``, refusing powers that would take unbounded time or memory to form exactly."""
+    if exponent.is_Number:
+        k = abs(exponent)
+        if base.is_Rational:
+            if base == 0 and exponent.is_negative:
+                raise fail("zero to a negative power (a division by zero)")
+            if abs(base) != 1 and base != 0:
+                bits = max(int(base.p).bit_length(), int(base.q).bit_length())
+                if k * bits > MAX_POWER_BITS:
+                    raise fail(f"the constant power is too large to compute exactly (more than {MAX_POWER_BITS} bits)")
+        elif k > MAX_EXPONENT:
+            raise fail(f"the exponent {exponent} is too large (at most {MAX_EXPONENT} in magnitude)")
+    return base**exponent
 
 
 def to_sympy(node: Node, symbols: Mapping[str, sympy.Symbol], text: str = "", *, for_spec: bool = False) -> sympy.Expr:
@@ -351,18 +447,23 @@ def to_sympy(node: Node, symbols: Mapping[str, sympy.Symbol], text: str = "", *,
         if isinstance(n, Neg):
             return -conv(n.operand)
         if isinstance(n, BinOp):
-            a, b = conv(n.left), conv(n.right)
-            if n.op == "+":
-                return a + b
-            if n.op == "-":
-                return a - b
-            if n.op == "*":
-                return a * b
-            if n.op == "/":
-                if b == 0:
-                    raise error("division by the constant zero", n.pos)
-                return a / b
-            return a**b
+            if n.op in _SUM:
+                first, spine = chain(n, _SUM)
+                terms = [conv(first)]
+                terms += [conv(b.right) if b.op == "+" else -conv(b.right) for b in spine]
+                return sympy.Add(*terms)
+            if n.op in _PRODUCT:
+                first, spine = chain(n, _PRODUCT)
+                factors = [conv(first)]
+                for b in spine:
+                    f = conv(b.right)
+                    if b.op == "/":
+                        if f == 0:
+                            raise error("division by the constant zero", b.pos)
+                        f = _power(f, sympy.Integer(-1), lambda m: error(m, b.pos))
+                    factors.append(f)
+                return sympy.Mul(*factors)
+            return _power(conv(n.left), conv(n.right), lambda m: error(m, n.pos))
         if isinstance(n, Call):
             if n.fn == "where":
                 if len(n.args) != 3:
@@ -375,7 +476,7 @@ def to_sympy(node: Node, symbols: Mapping[str, sympy.Symbol], text: str = "", *,
             arity = _ARITY.get(n.fn)
             if arity is not None and len(n.args) != arity:
                 raise error(f"{n.fn}() takes {arity} argument(s), got {len(n.args)}", n.pos)
-            if n.fn in {"min", "max"} and len(n.args) < 2:
+            if n.fn in {"min", "max", "Min", "Max"} and len(n.args) < 2:
                 raise error(f"{n.fn}() takes at least 2 arguments", n.pos)
             return FUNCTIONS[n.fn](*[conv(a) for a in n.args])
         raise error("a comparison or connective is not allowed here (use where(cond, a, b))", n.pos)
@@ -395,6 +496,24 @@ def to_sympy(node: Node, symbols: Mapping[str, sympy.Symbol], text: str = "", *,
         raise error("expected a condition (a comparison)", n.pos)
 
     return conv(node)
+
+
+def check_finite(expr: sympy.Basic, what: str) -> None:
+    """Raise ExpressionError unless ``expr`` is a real expression whose constants are finite doubles.
+
+    Refuses ``zoo``/``oo``/``nan`` (a constant division by zero, ``log(0)``), the imaginary unit
+    (``sqrt(-1)``) and exact constants beyond the double range (which would simulate as inf).
+    """
+    if not isinstance(expr, sympy.Expr):
+        raise ExpressionError(f"{what} is not an arithmetic expression (got {type(expr).__name__})")
+    if expr.has(sympy.zoo, sympy.oo, -sympy.oo, sympy.nan):
+        raise ExpressionError(f"{what} is not finite ({sympy.sstr(expr)[:200]}): a constant division by zero, "
+                              "log(0) or an infinite constant")
+    if expr.has(sympy.I):
+        raise ExpressionError(f"{what} is not real ({sympy.sstr(expr)[:200]}): e.g. sqrt or log of a negative constant")
+    for number in expr.atoms(sympy.Number):
+        if abs(number) > _DOUBLE_MAX_SYMPY:
+            raise ExpressionError(f"{what} has a constant too large for double precision")
 
 
 def check_names(expr: sympy.Expr, allowed: Sequence[str], what: str) -> None:

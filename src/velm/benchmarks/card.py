@@ -18,9 +18,10 @@ Expression contexts:
 
 from __future__ import annotations
 
-import json
 import math
-import tomllib
+import re
+from collections import Counter
+from fractions import Fraction
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -29,17 +30,30 @@ import numpy as np
 import sympy
 import yaml
 
+from velm.datafile import parse_data, read_text_file
 from velm.errors import CardError, ExpressionError, SpecError
-from velm.expr import parse_arith, symbol
+from velm.expr import check_finite, parse_arith, symbol
 
 __all__ = ["Card", "NoiseSpec", "load_card", "card_from_dict"]
 
 _FIELDS = {
     "name", "description", "state", "action", "dt", "horizon", "initial", "constants", "define", "noise",
-    "dynamics", "safe", "reward", "state_clip", "flags",
+    "dynamics", "safe", "reward", "state_clip", "flags", "allow_unsafe_initial",
 }
 _REQUIRED = ["name", "state", "action", "dt", "horizon", "initial", "dynamics", "safe", "reward"]
 _RESERVED = {"dt", "cost", "t", "pi", "E", "where", "and", "or", "not"}
+
+#: the longest horizon a card may ask for (steps per episode)
+MAX_HORIZON = 100_000
+#: the longest expression text of one field (characters)
+MAX_EXPRESSION_LENGTH = 10_000
+#: the most state and action variables, and the most entries of constants, define, noise and flags
+MAX_VARIABLES = 64
+MAX_ENTRIES = 256
+#: card names become run-directory names: letters, digits, '_' and '-' (not first), at most 64 characters
+_CARD_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_-]{0,63}\Z")
+#: the initial box's corners are all checked against the formula up to this many state variables
+_MAX_CORNER_DIMENSION = 10
 
 
 @dataclass(frozen=True)
@@ -73,6 +87,7 @@ class Card:
     state_clip_low: np.ndarray | None = None
     state_clip_high: np.ndarray | None = None
     flags: Mapping[str, str] = field(default_factory=dict)
+    allow_unsafe_initial: bool = False
     source: str | None = None
 
     # ------------------------------------------------------------------ derived objects
@@ -102,7 +117,7 @@ class Card:
         for key, text in self.define.items():
             e = _parse_field(text, [*names, *out], f"define.{key}", self.source)
             e = e.xreplace(consts).xreplace({symbol(k): v for k, v in out.items()})
-            out[key] = e
+            out[key] = _finite(e, f"define.{key}", self.source)
         return out
 
     def dynamics_exprs(self) -> tuple[sympy.Expr, ...]:
@@ -113,7 +128,7 @@ class Card:
         exprs = []
         for s, text in zip(self.state_names, self.dynamics):
             e = _parse_field(text, names, f"dynamics.{s}", self.source)
-            exprs.append(e.xreplace(consts).xreplace(defs))
+            exprs.append(_finite(e.xreplace(consts).xreplace(defs), f"dynamics.{s}", self.source))
         return tuple(exprs)
 
     def reward_expr(self) -> sympy.Expr:
@@ -125,7 +140,7 @@ class Card:
         ]
         e = _parse_field(self.reward, names, "reward", self.source)
         defs = {symbol(k): v.xreplace(prev) for k, v in self.definition_exprs().items()}
-        return e.xreplace(self._constant_map()).xreplace(defs)
+        return _finite(e.xreplace(self._constant_map()).xreplace(defs), "reward", self.source)
 
     def flag_exprs(self) -> dict[str, sympy.Expr]:
         """Each flag's condition as a 0/1 sympy Piecewise over the successor state."""
@@ -133,7 +148,7 @@ class Card:
         out = {}
         for key, text in self.flags.items():
             e = _parse_field(f"where({text}, 1, 0)", names, f"flags.{key}", self.source)
-            out[key] = e.xreplace(self._constant_map())
+            out[key] = _finite(e.xreplace(self._constant_map()), f"flags.{key}", self.source)
         return out
 
     def spec_obj(self):
@@ -203,6 +218,8 @@ class Card:
             d["state_clip"] = {"low": self.state_clip_low.tolist(), "high": self.state_clip_high.tolist()}
         if self.flags:
             d["flags"] = dict(self.flags)
+        if self.allow_unsafe_initial:
+            d["allow_unsafe_initial"] = True
         return d
 
     def to_yaml(self) -> str:
@@ -221,33 +238,61 @@ def _exact(x: float) -> sympy.Expr:
 
 
 def _parse_field(text: Any, names: Sequence[str], where: str, source: str | None) -> sympy.Expr:
-    if not isinstance(text, str):
-        if isinstance(text, (int, float)) and not isinstance(text, bool):
-            text = repr(text)
-        else:
-            raise CardError(f"expected an expression string, got {type(text).__name__}", where, source)
+    text = _expression_text(text, where, source)
     try:
         return parse_arith(text, names)
     except ExpressionError as exc:
         raise CardError(str(exc), where, source) from exc
 
 
+def _expression_text(text: Any, where: str, source: str | None) -> str:
+    """The text of an expression field (a number is its decimal text), at most MAX_EXPRESSION_LENGTH long."""
+    if isinstance(text, (int, float)) and not isinstance(text, bool):
+        text = repr(_number(text, where, source))
+    if not isinstance(text, str):
+        raise CardError(f"expected an expression string, got {type(text).__name__}", where, source)
+    if len(text) > MAX_EXPRESSION_LENGTH:
+        raise CardError(f"the expression is too long ({len(text)} characters, at most {MAX_EXPRESSION_LENGTH})",
+                        where, source)
+    return text
+
+
+def _finite(e: sympy.Expr, where: str, source: str | None) -> sympy.Expr:
+    """``e`` once every constant is substituted: refuse zoo (a constant division by zero), inf, nan, complex."""
+    try:
+        check_finite(e, "the expression (with the constants substituted)")
+    except ExpressionError as exc:
+        raise CardError(str(exc), where, source) from exc
+    return e
+
+
 def _number(v: Any, where: str, source: str | None) -> float:
     if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise CardError(f"expected a number, got {v!r}", where, source)
-    if not math.isfinite(v):
-        raise CardError(f"expected a finite number, got {v!r}", where, source)
+        raise CardError(f"expected a number, got {_short(v)}", where, source)
+    try:
+        finite = math.isfinite(v)
+    except OverflowError:  # an int beyond the double range
+        finite = False
+    if not finite:
+        raise CardError(f"expected a finite number (within the double range), got {_short(v)}", where, source)
     return v
 
 
-def _names(v: Any, where: str, source: str | None) -> tuple[str, ...]:
+def _short(v: Any) -> str:
+    text = repr(v)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+def _names(v: Any, where: str, source: str | None, most: int = MAX_VARIABLES) -> tuple[str, ...]:
     if not isinstance(v, list) or not v:
         raise CardError("expected a non-empty list of names", where, source)
+    if len(v) > most:
+        raise CardError(f"at most {most} names, got {len(v)}", where, source)
     out = []
     for i, n in enumerate(v):
         if not isinstance(n, str) or not n.isidentifier() or n in _RESERVED or n.startswith("prev_"):
             raise CardError(
-                f"item {i}: {n!r} is not a usable name (identifiers only; not reserved: "
+                f"item {i}: {_short(n)} is not a usable name (identifiers only; not reserved: "
                 f"{', '.join(sorted(_RESERVED))}; not starting with 'prev_')",
                 where, source,
             )
@@ -261,7 +306,7 @@ def _bounds_vector(v: Any, n: int, where: str, source: str | None) -> np.ndarray
     if isinstance(v, (int, float)) and not isinstance(v, bool):
         return np.full(n, _number(v, where, source), dtype=float)
     if not isinstance(v, list) or len(v) != n:
-        raise CardError(f"expected a number or a list of {n} numbers, got {v!r}", where, source)
+        raise CardError(f"expected a number or a list of {n} numbers, got {_short(v)}", where, source)
     return np.array([_number(x, f"{where}[{i}]", source) for i, x in enumerate(v)], dtype=float)
 
 
@@ -273,6 +318,8 @@ def _mapping(raw: Mapping, key: str, source: str | None, required: bool = False)
         return {}
     if not isinstance(v, Mapping):
         raise CardError(f"expected a mapping, got {type(v).__name__}", key, source)
+    if len(v) > MAX_ENTRIES:
+        raise CardError(f"at most {MAX_ENTRIES} entries, got {len(v)}", key, source)
     return dict(v)
 
 
@@ -281,7 +328,7 @@ def card_from_dict(raw: Mapping[str, Any], source: str | None = None) -> Card:
     the field."""
     if not isinstance(raw, Mapping):
         raise CardError("a card must be a mapping of fields", None, source)
-    unknown = sorted(set(raw) - _FIELDS)
+    unknown = sorted(str(k) for k in set(raw) - _FIELDS)
     if unknown:
         raise CardError(f"unknown field(s) {', '.join(unknown)}; known fields: {', '.join(sorted(_FIELDS))}",
                         None, source)
@@ -290,8 +337,9 @@ def card_from_dict(raw: Mapping[str, Any], source: str | None = None) -> Card:
             raise CardError("is required", key, source)
 
     name = raw["name"]
-    if not isinstance(name, str) or not name.strip():
-        raise CardError("expected a non-empty string", "name", source)
+    if not isinstance(name, str) or not _CARD_NAME.match(name.strip()):
+        raise CardError(f"expected a simple name (letters, digits, '_' and '-', at most 64 characters; it names "
+                        f"run directories), got {_short(name)}", "name", source)
     description = raw.get("description") or ""
     if not isinstance(description, str):
         raise CardError("expected a string", "description", source)
@@ -301,7 +349,7 @@ def card_from_dict(raw: Mapping[str, Any], source: str | None = None) -> Card:
     action = raw["action"]
     if not isinstance(action, Mapping):
         raise CardError("expected a mapping with names, low, high", "action", source)
-    extra = sorted(set(action) - {"names", "low", "high"})
+    extra = sorted(str(k) for k in set(action) - {"names", "low", "high"})
     if extra:
         raise CardError(f"unknown field(s) {', '.join(extra)} (expected names, low, high)", "action", source)
     for key in ("names", "low", "high"):
@@ -318,8 +366,8 @@ def card_from_dict(raw: Mapping[str, Any], source: str | None = None) -> Card:
     if dt <= 0:
         raise CardError(f"must be positive, got {dt}", "dt", source)
     horizon = raw["horizon"]
-    if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
-        raise CardError(f"must be a positive integer, got {horizon!r}", "horizon", source)
+    if isinstance(horizon, bool) or not isinstance(horizon, int) or not 1 <= horizon <= MAX_HORIZON:
+        raise CardError(f"must be a positive integer of at most {MAX_HORIZON}, got {_short(horizon)}", "horizon", source)
 
     initial = _mapping(raw, "initial", source, required=True)
     missing = [s for s in state if s not in initial]
@@ -334,7 +382,7 @@ def card_from_dict(raw: Mapping[str, Any], source: str | None = None) -> Card:
         if isinstance(iv, (int, float)) and not isinstance(iv, bool):
             iv = [iv, iv]
         if not isinstance(iv, list) or len(iv) != 2:
-            raise CardError(f"expected [low, high], got {iv!r}", f"initial.{s}", source)
+            raise CardError(f"expected [low, high], got {_short(iv)}", f"initial.{s}", source)
         lo = _number(iv[0], f"initial.{s}", source)
         hi = _number(iv[1], f"initial.{s}", source)
         if lo > hi:
@@ -351,21 +399,25 @@ def card_from_dict(raw: Mapping[str, Any], source: str | None = None) -> Card:
         _names([k], f"noise.{k}", source)
         if not isinstance(v, Mapping) or set(v) != {"kind", "scale"}:
             raise CardError("expected {kind: normal|uniform, scale: number}", f"noise.{k}", source)
-        if v["kind"] not in ("normal", "uniform"):
-            raise CardError(f"kind must be 'normal' or 'uniform', got {v['kind']!r}", f"noise.{k}", source)
+        if not isinstance(v["kind"], str) or v["kind"] not in ("normal", "uniform"):
+            raise CardError(f"kind must be 'normal' or 'uniform', got {_short(v['kind'])}", f"noise.{k}", source)
         scale = _number(v["scale"], f"noise.{k}.scale", source)
         if scale < 0:
             raise CardError("scale must be non-negative", f"noise.{k}.scale", source)
         noise[k] = NoiseSpec(v["kind"], float(scale))
     define = _mapping(raw, "define", source)
-    for k in define:
+    for k, v in define.items():
         _names([k], f"define.{k}", source)
+        define[k] = _expression_text(v, f"define.{k}", source)
     flags = _mapping(raw, "flags", source)
-    for k in flags:
+    for k, v in flags.items():
         _names([k], f"flags.{k}", source)
+        if not isinstance(v, str):
+            raise CardError(f"expected a condition string, got {type(v).__name__}", f"flags.{k}", source)
+        _expression_text(v, f"flags.{k}", source)
     all_names = [*state, *action_names, *constants, *noise, *define, *flags]
     if len(set(all_names)) != len(all_names):
-        dup = sorted({x for x in all_names if all_names.count(x) > 1})
+        dup = sorted(x for x, count in Counter(all_names).items() if count > 1)
         raise CardError(f"names used twice across state/action/constants/noise/define/flags: {dup}", None, source)
 
     dynamics_raw = _mapping(raw, "dynamics", source, required=True)
@@ -374,8 +426,7 @@ def card_from_dict(raw: Mapping[str, Any], source: str | None = None) -> Card:
     if missing or extra:
         raise CardError(f"needs one update expression per state variable; missing {missing}, unknown {extra}",
                         "dynamics", source)
-    dynamics = tuple(str(dynamics_raw[s]) if isinstance(dynamics_raw[s], (int, float)) else dynamics_raw[s]
-                     for s in state)
+    dynamics = tuple(_expression_text(dynamics_raw[s], f"dynamics.{s}", source) for s in state)
 
     clip_low = clip_high = None
     if raw.get("state_clip") is not None:
@@ -393,23 +444,85 @@ def card_from_dict(raw: Mapping[str, Any], source: str | None = None) -> Card:
     reward = raw["reward"]
     if not isinstance(safe, str):
         raise CardError("expected a formula string", "safe", source)
-    if not isinstance(reward, (str, int, float)) or isinstance(reward, bool):
-        raise CardError("expected an expression string", "reward", source)
+    reward = _expression_text(reward, "reward", source)
+    allow_unsafe_initial = raw.get("allow_unsafe_initial", False)
+    if not isinstance(allow_unsafe_initial, bool):
+        raise CardError(f"expected true or false, got {_short(allow_unsafe_initial)}", "allow_unsafe_initial", source)
 
     card = Card(
         name=name.strip(), description=description.strip(), state_names=state, action_names=action_names,
         action_low=low, action_high=high, dt=dt, horizon=horizon, init_low=init_low, init_high=init_high,
-        dynamics=dynamics, spec=safe, reward=str(reward), constants=constants,
-        define={k: (str(v) if isinstance(v, (int, float)) else v) for k, v in define.items()},
+        dynamics=dynamics, spec=safe, reward=reward, constants=constants, define=define,
         noise=noise, state_clip_low=clip_low, state_clip_high=clip_high,
-        flags={k: v for k, v in flags.items()}, source=source,
+        flags={k: v for k, v in flags.items()}, allow_unsafe_initial=allow_unsafe_initial, source=source,
     )
     # parse everything now, so that a bad card fails at load time with the field named
     card.dynamics_exprs()
     card.reward_expr()
     card.flag_exprs()
-    card.spec_obj()
+    _check_initial_box(card)
     return card
+
+
+def _exact_holds(spec, point: Sequence[Fraction]) -> bool:
+    """The formula at a point of exact rationals, decided exactly (no rounding)."""
+    from velm.spec.spec import _fold
+
+    values = {symbol(n): sympy.Rational(v.numerator, v.denominator) for n, v in zip(spec.names, point)}
+    truth = []
+    for atom in spec.atoms:
+        g = atom.expr.xreplace(values)
+        truth.append(bool(g < 0) if atom.strict else bool(g <= 0))
+    return bool(_fold(spec.tree, truth, lambda a, b: a and b, lambda a, b: a or b))
+
+
+def _constant_false(spec) -> bool:
+    """Whether the formula is false whatever its state-dependent atoms are (``1 <= 0``, ``x <= 1 and 2 < 1``)."""
+    from velm.spec.spec import _fold
+
+    def lift(atom) -> bool | None:  # None: depends on the state
+        if atom.linear and all(c == 0 for c in atom.coeffs_exact):
+            return bool(atom.const_exact < 0) if atom.strict else bool(atom.const_exact <= 0)
+        return None
+
+    def conj(a, b):
+        return False if a is False or b is False else (True if a is True and b is True else None)
+
+    def disj(a, b):
+        return True if a is True or b is True else (False if a is False and b is False else None)
+
+    return _fold(spec.tree, [lift(a) for a in spec.atoms], conj, disj) is False
+
+
+def _check_initial_box(card: Card) -> None:
+    """Refuse a formula that is false whatever the state, and (unless ``allow_unsafe_initial``) one that is
+    false at the initial box's centre or at one of its corners (all corners up to 10 state variables, else
+    the lowest and the highest). The points are the card's exact decimals and the formula is decided exactly.
+    """
+    spec = card.spec_obj()
+    if _constant_false(spec):
+        raise CardError(f"the safety formula {card.spec!r} is false in every state", "safe", card.source)
+    if card.allow_unsafe_initial:
+        return
+    lo = [Fraction(repr(float(x))) for x in card.init_low]
+    hi = [Fraction(repr(float(x))) for x in card.init_high]
+    centre = [(a + b) / 2 for a, b in zip(lo, hi)]
+    if not _exact_holds(spec, centre):
+        raise CardError(
+            f"the safety formula {card.spec!r} is false at the centre {[float(c) for c in centre]} of the initial "
+            "box: the initial states must be safe (set allow_unsafe_initial: true if this is intended)",
+            "initial", card.source)
+    if card.n_state <= _MAX_CORNER_DIMENSION:
+        corners = (tuple(hi[i] if (k >> i) & 1 else lo[i] for i in range(card.n_state))
+                   for k in range(2**card.n_state))
+    else:
+        corners = iter([tuple(lo), tuple(hi)])
+    for corner in corners:
+        if not _exact_holds(spec, corner):
+            raise CardError(
+                f"the safety formula {card.spec!r} is false at the corner {[float(c) for c in corner]} of the "
+                "initial box: the initial box must lie inside the safe set (set allow_unsafe_initial: true if "
+                "this is intended)", "initial", card.source)
 
 
 def load_card(path: str | Path) -> Card:
@@ -417,16 +530,7 @@ def load_card(path: str | Path) -> Card:
     p = Path(path)
     if not p.is_file():
         raise CardError(f"no such card file: {p}")
-    text = p.read_text()
-    try:
-        if p.suffix in (".yaml", ".yml"):
-            raw = yaml.safe_load(text)
-        elif p.suffix == ".toml":
-            raw = tomllib.loads(text)
-        elif p.suffix == ".json":
-            raw = json.loads(text)
-        else:
-            raise CardError(f"unknown card format {p.suffix!r}: use .yaml, .toml or .json", None, str(p))
-    except (yaml.YAMLError, tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
-        raise CardError(f"cannot be read: {exc}", None, str(p)) from exc
+    if p.suffix not in (".yaml", ".yml", ".toml", ".json"):
+        raise CardError(f"unknown card format {p.suffix!r}: use .yaml, .toml or .json", None, str(p))
+    raw = parse_data(read_text_file(p, CardError, "card file"), p.suffix, CardError, str(p))
     return card_from_dict(raw, source=str(p))

@@ -22,6 +22,9 @@ from velm.spec.atom import Atom
 
 #: the most abs() terms one comparison may have (it expands into 2**k atoms)
 MAX_ABS_TERMS = 4
+#: the longest formula text (characters) and the most distinct atoms of its normal form
+MAX_FORMULA_LENGTH = 10_000
+MAX_ATOMS = 1_000
 
 _NAME = re.compile(r"[A-Za-z_][A-Za-z_0-9]*\Z")
 _NEGATED = {"<=": ">", "<": ">=", ">=": "<", ">": "<="}
@@ -121,15 +124,22 @@ class _Builder:
             raise self.fail("a number in this comparison is too large for double precision", pos) from None
         key = (atom.expr, atom.strict)
         if key not in self._index:
+            if len(self.atoms) >= MAX_ATOMS:
+                raise self.fail(f"the formula has too many distinct comparisons (at most {MAX_ATOMS} after "
+                                "expanding abs terms)", pos)
             self._index[key] = len(self.atoms)
             self.atoms.append(atom)
         return ("atom", self._index[key])
 
 
 def _mentions_a_name(node: E.Node) -> bool:
-    if isinstance(node, E.Name):
-        return True
-    return any(_mentions_a_name(c) for c in _children(node))
+    stack = [node]
+    while stack:
+        n = stack.pop()
+        if isinstance(n, E.Name):
+            return True
+        stack.extend(_children(n))
+    return False
 
 
 def _join(op: str, items: list[Tree]) -> Tree:
@@ -153,6 +163,8 @@ def build(text: str, names: Sequence[str]) -> tuple[tuple[str, ...], tuple[Atom,
         raise SpecError(f"a safety formula must be a string, got {type(text).__name__}")
     if not text.strip():
         raise SpecError("the safety formula is empty", text, 0)
+    if len(text) > MAX_FORMULA_LENGTH:
+        raise SpecError(f"the safety formula is too long ({len(text)} characters, at most {MAX_FORMULA_LENGTH})")
     node = E.parse(text, for_spec=True)
     builder = _Builder(text, names)
     tree = builder.logic(node, negate=False)

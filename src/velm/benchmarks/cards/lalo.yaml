@@ -4,6 +4,7 @@ state: [x1, x2, x3, x4, x5, x6, x7]
 action: {names: [u], low: [-10.0], high: [10.0]}
 dt: 0.1
 horizon: 100
+allow_unsafe_initial: true  # as in the paper: the initial box lies in the unsafe box; s0 is never counted
 initial:
   x1: [1.15, 1.25]
   x2: [1.00, 1.10]

@@ -1,0 +1,65 @@
+"""Reading small data files (cards, grids) given by a user: size, encoding and parser failures as velm errors."""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+__all__ = ["MAX_FILE_BYTES", "MAX_BRACKET_NESTING", "read_text_file", "bracket_nesting", "parse_data"]
+
+#: the largest data file read (bytes)
+MAX_FILE_BYTES = 1_000_000
+#: the deepest nesting of [ ] and { } accepted (the parsers recurse on it)
+MAX_BRACKET_NESTING = 32
+
+
+def read_text_file(p: Path, error: type[Exception], what: str, max_bytes: int = MAX_FILE_BYTES) -> str:
+    """The UTF-8 text of a small data file, or ``error`` naming the file (unreadable, too large, binary)."""
+    try:
+        with open(p, "rb") as fh:
+            data = fh.read(max_bytes + 1)
+    except OSError as exc:
+        raise error(f"{p}: cannot read the {what}: {exc.strerror or exc}") from None
+    if len(data) > max_bytes:
+        raise error(f"{p}: the {what} is larger than {max_bytes} bytes")
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise error(f"{p}: the {what} is not UTF-8 text (byte {exc.start}): is it a binary file?") from None
+    if "\x00" in text:
+        raise error(f"{p}: the {what} contains NUL characters: is it a binary file?")
+    return text
+
+
+def bracket_nesting(text: str) -> int:
+    """The deepest nesting of [ ] and { } in ``text`` (quotes ignored: an upper bound for YAML, TOML, JSON)."""
+    depth = deepest = 0
+    for ch in text:
+        if ch in "[{":
+            depth += 1
+            deepest = max(deepest, depth)
+        elif ch in "]}":
+            depth = max(0, depth - 1)
+    return deepest
+
+
+def parse_data(text: str, suffix: str, error: type[Exception], source: str) -> Any:
+    """YAML, TOML or JSON text as plain data, every parser failure (and deep nesting) an ``error``."""
+    if bracket_nesting(text) > MAX_BRACKET_NESTING:
+        raise error(f"{source}: nested more than {MAX_BRACKET_NESTING} levels of [ ] or {{ }}")
+    try:
+        if suffix in (".yaml", ".yml"):
+            return yaml.safe_load(text)
+        if suffix == ".toml":
+            return tomllib.loads(text)
+        if suffix == ".json":
+            return json.loads(text)
+    # ValueError covers JSON errors, huge integers and YAML's impossible dates; RecursionError deep block nesting
+    except (yaml.YAMLError, tomllib.TOMLDecodeError, ValueError, TypeError, RecursionError) as exc:
+        detail = str(exc) if not isinstance(exc, RecursionError) else "nested too deeply"
+        raise error(f"{source}: cannot be read: {detail}") from None
+    raise error(f"{source}: unknown format {suffix!r}: use .yaml, .toml or .json")
