@@ -2,21 +2,28 @@
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
-import yaml
 
 from velm.benchmarks import resolve_card
+from velm.datafile import parse_data, read_text_file
 from velm.errors import ConfigError, VelmError
 from velm.train.config import PRESETS, apply_overrides, preset
 
-__all__ = ["Grid", "Cell", "load_grid", "grid_from_dict"]
+__all__ = ["Grid", "Cell", "load_grid", "grid_from_dict", "check_workers"]
 
 _FIELDS = {"name", "benchmarks", "seeds", "methods", "preset", "overrides", "per_benchmark", "per_method",
            "backend", "workers", "ray_address", "retries"}
 METHODS = ("velm", "sac")
+#: grid names become directory names: letters, digits, '_', '-' and '.' (not first), at most 64 characters
+_GRID_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}\Z")
+#: the most workers, retries, seeds and benchmarks a grid may ask for
+MAX_WORKERS = 1024
+MAX_RETRIES = 100
+MAX_LIST = 10_000
 
 
 @dataclass(frozen=True)
@@ -70,25 +77,62 @@ class Grid:
                 "retries": self.retries}
 
 
+def _short(v: Any) -> str:
+    text = repr(v)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
 def _list(raw: Mapping, key: str, kind: type) -> tuple:
     v = raw.get(key)
-    if isinstance(v, kind):
+    if isinstance(v, kind) and not isinstance(v, bool):
         v = [v]
     if not isinstance(v, list) or not v or not all(isinstance(x, kind) and not isinstance(x, bool) for x in v):
-        raise ConfigError(f"grid field '{key}': expected a non-empty list of {kind.__name__}, got {v!r}")
+        raise ConfigError(f"grid field '{key}': expected a non-empty list of {kind.__name__}, got {_short(v)}")
+    if len(v) > MAX_LIST:
+        raise ConfigError(f"grid field '{key}': at most {MAX_LIST} entries, got {len(v)}")
     return tuple(v)
+
+
+def check_workers(workers: Any, what: str = "workers") -> int | None:
+    """``workers`` if it is None or an integer from 1 to MAX_WORKERS, else a ConfigError naming ``what``."""
+    if workers is None:
+        return None
+    if isinstance(workers, bool) or not isinstance(workers, int) or not 1 <= workers <= MAX_WORKERS:
+        raise ConfigError(f"{what}: expected a positive integer of at most {MAX_WORKERS}, got {_short(workers)}")
+    return workers
+
+
+def _check_fields(raw: Any) -> None:
+    """The grid's own fields: the mapping, its keys and every scalar field's type and range."""
+    if not isinstance(raw, Mapping):
+        raise ConfigError(f"a grid must be a mapping of fields, got {type(raw).__name__}")
+    unknown = set(raw) - _FIELDS
+    if unknown:
+        raise ConfigError(f"unknown grid field(s) {sorted(map(str, unknown))}; known: {sorted(_FIELDS)}")
+    name = raw.get("name", "experiment")
+    if not isinstance(name, str) or not _GRID_NAME.match(name):
+        raise ConfigError(f"grid field 'name': expected a simple name (letters, digits, '_', '-', '.'; it names "
+                          f"the output directory), got {_short(name)}")
+    for key in ("preset", "backend", "ray_address"):
+        if raw.get(key) is not None and not isinstance(raw[key], str):
+            raise ConfigError(f"grid field '{key}': expected a string, got {_short(raw[key])}")
+    check_workers(raw.get("workers"), "grid field 'workers'")
+    retries = raw.get("retries", 1)
+    if isinstance(retries, bool) or not isinstance(retries, int) or not 0 <= retries <= MAX_RETRIES:
+        raise ConfigError(f"grid field 'retries': expected an integer from 0 to {MAX_RETRIES}, got {_short(retries)}")
+    for key in ("overrides", "per_benchmark", "per_method"):
+        if raw.get(key) is not None and not isinstance(raw[key], Mapping):
+            raise ConfigError(f"grid field '{key}': expected a mapping, got {type(raw[key]).__name__}")
+    for key in ("per_benchmark", "per_method"):
+        for sub, v in (raw.get(key) or {}).items():
+            if not isinstance(v, Mapping):
+                raise ConfigError(f"grid field '{key}.{sub}': expected a mapping of overrides, got {_short(v)}")
 
 
 def grid_from_dict(raw: Mapping[str, Any]) -> Grid:
     """Validate a grid; every cell's configuration is built once here so that a typo fails before any run."""
-    if not isinstance(raw, Mapping):
-        raise ConfigError("a grid must be a mapping of fields")
-    unknown = set(raw) - _FIELDS
-    if unknown:
-        raise ConfigError(f"unknown grid field(s) {sorted(unknown)}; known: {sorted(_FIELDS)}")
+    _check_fields(raw)
     name = raw.get("name", "experiment")
-    if not isinstance(name, str) or not name or "/" in name:
-        raise ConfigError(f"grid field 'name': expected a simple name, got {name!r}")
     benchmarks = _list(raw, "benchmarks", str)
     seeds = _list(raw, "seeds", int)
     methods = _list(raw, "methods", str) if "methods" in raw else ("velm", "sac")
@@ -102,14 +146,7 @@ def grid_from_dict(raw: Mapping[str, Any]) -> Grid:
     if backend not in ("local", "ray"):
         raise ConfigError(f"grid field 'backend': expected 'local' or 'ray', got {backend!r}")
     workers = raw.get("workers")
-    if workers is not None and (not isinstance(workers, int) or workers < 1):
-        raise ConfigError(f"grid field 'workers': expected a positive integer, got {workers!r}")
     retries = raw.get("retries", 1)
-    if not isinstance(retries, int) or retries < 0:
-        raise ConfigError(f"grid field 'retries': expected a non-negative integer, got {retries!r}")
-    for key in ("overrides", "per_benchmark", "per_method"):
-        if raw.get(key) is not None and not isinstance(raw[key], Mapping):
-            raise ConfigError(f"grid field '{key}': expected a mapping")
     grid = Grid(name=name, benchmarks=benchmarks, seeds=seeds, methods=methods, preset=pre,
                 overrides=dict(raw.get("overrides") or {}), per_benchmark=dict(raw.get("per_benchmark") or {}),
                 per_method=dict(raw.get("per_method") or {}), backend=backend, workers=workers,
@@ -129,12 +166,13 @@ def grid_from_dict(raw: Mapping[str, Any]) -> Grid:
 
 
 def load_grid(path: str | Path) -> Grid:
-    """Read a grid from YAML (or JSON)."""
+    """Read a grid from YAML (or JSON); an unreadable, binary or garbled file is a ConfigError naming it."""
     p = Path(path)
     if not p.is_file():
         raise ConfigError(f"no such grid file: {p}")
+    suffix = ".json" if p.suffix == ".json" else ".yaml"  # JSON is YAML too, but its own parser is stricter
+    raw = parse_data(read_text_file(p, ConfigError, "grid file"), suffix, ConfigError, str(p))
     try:
-        raw = yaml.safe_load(p.read_text())
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{p}: cannot be read: {exc}") from exc
-    return grid_from_dict(raw)
+        return grid_from_dict(raw)
+    except ConfigError as exc:
+        raise ConfigError(f"{p}: {exc}") from None

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from velm.errors import ConfigError
-from velm.experiments.grid import Cell, Grid, grid_from_dict, load_grid
+from velm.experiments.grid import Cell, Grid, check_workers, grid_from_dict, load_grid
 
 __all__ = ["run", "CellOutcome", "ExperimentResult", "cell_finished"]
 
@@ -173,7 +173,7 @@ def run(grid: Grid | str | Path | dict, out: str | Path = "experiments", *, back
     elif isinstance(grid, dict):
         grid = grid_from_dict(grid)
     backend = backend or grid.backend
-    workers = workers or grid.workers or max(1, os.cpu_count() or 1)
+    workers = check_workers(workers) or grid.workers or max(1, os.cpu_count() or 1)
     root = Path(out) / grid.name
     (root / "cells").mkdir(parents=True, exist_ok=True)
     saved = root / "grid.json"
