@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from velm.datafile import MAX_BRACKET_NESTING, bracket_nesting
 from velm.errors import ConfigError
 
 __all__ = ["TimeVaryingLinear"]
@@ -19,19 +20,21 @@ class TimeVaryingLinear:
     """``action = clip(K[t] @ s + b[t], low, high)`` with K of shape (H, m, n) and b of shape (H, m)."""
 
     def __init__(self, K: Any, b: Any, low: Any, high: Any):
-        K = np.array(K, dtype=float)
-        b = np.array(b, dtype=float)
-        if K.ndim != 3:
-            raise ConfigError(f"K must have shape (H, m, n), got {K.shape}")
+        K = _array(K, "K")
+        b = _array(b, "b")
+        if K.ndim != 3 or 0 in K.shape:
+            raise ConfigError(f"K must have shape (H, m, n) with H, m, n >= 1, got {K.shape}")
         H, m, n = K.shape
         if b.shape != (H, m):
             raise ConfigError(f"b must have shape {(H, m)} to match K {K.shape}, got {b.shape}")
-        low = np.broadcast_to(np.asarray(low, dtype=float), (m,)).copy()
-        high = np.broadcast_to(np.asarray(high, dtype=float), (m,)).copy()
+        low = _bound(low, m, "low")
+        high = _bound(high, m, "high")
         if np.any(low > high):
             raise ConfigError(f"action bounds are inverted: low={low}, high={high}")
-        if not (np.all(np.isfinite(K)) and np.all(np.isfinite(b))):
-            raise ConfigError("controller gains must be finite")
+        if not np.all(np.isfinite(K)):
+            raise ConfigError("K: controller gains must be finite")
+        if not np.all(np.isfinite(b)):
+            raise ConfigError("b: controller offsets must be finite")
         self.K, self.b, self.low, self.high = K, b, low, high
 
     @property
@@ -65,7 +68,23 @@ class TimeVaryingLinear:
     def from_dict(cls, d: dict) -> "TimeVaryingLinear":
         if not isinstance(d, dict) or d.get("format") != _FORMAT:
             raise ConfigError(f"not a velm controller file (expected format {_FORMAT!r})")
+        missing = [k for k in ("K", "b", "low", "high") if k not in d]
+        if missing:
+            raise ConfigError(f"controller file is missing the field(s) {', '.join(missing)}")
         return cls(d["K"], d["b"], d["low"], d["high"])
+
+    @classmethod
+    def from_json(cls, text: str) -> "TimeVaryingLinear":
+        """A controller from the JSON text :meth:`save` writes; anything else is a ConfigError."""
+        if not isinstance(text, str):
+            raise ConfigError(f"a controller file's text must be a string, got {type(text).__name__}")
+        if bracket_nesting(text) > MAX_BRACKET_NESTING:
+            raise ConfigError(f"controller file is nested more than {MAX_BRACKET_NESTING} levels deep")
+        try:
+            d = json.loads(text)
+        except (ValueError, RecursionError) as exc:  # JSONDecodeError, or an integer with too many digits
+            raise ConfigError(f"controller file is not valid JSON: {exc}") from None
+        return cls.from_dict(d)
 
     def save(self, path: str | Path) -> None:
         """Write the controller as JSON (doubles are written with round-trip precision)."""
@@ -73,16 +92,52 @@ class TimeVaryingLinear:
 
     @classmethod
     def load(cls, path: str | Path) -> "TimeVaryingLinear":
+        """Read a controller written by :meth:`save`; a missing, binary or malformed file is a ConfigError naming it."""
         try:
-            d = json.loads(Path(path).read_text())
-        except json.JSONDecodeError as exc:
-            raise ConfigError(f"{path}: not valid JSON: {exc}") from exc
-        return cls.from_dict(d)
+            data = Path(path).read_bytes()
+        except OSError as exc:
+            raise ConfigError(f"{path}: cannot read the controller file: {exc.strerror or exc}") from None
+        try:
+            return cls.from_json(data.decode("utf-8"))
+        except UnicodeDecodeError as exc:
+            raise ConfigError(f"{path}: the controller file is not UTF-8 text (byte {exc.start})") from None
+        except ConfigError as exc:
+            raise ConfigError(f"{path}: {exc}") from None
 
     @classmethod
     def constant(cls, K: Any, horizon: int, low: Any, high: Any, b: Any | None = None) -> "TimeVaryingLinear":
         """The same gain K (m, n) at every step (e.g. an LQR gain)."""
-        K = np.asarray(K, dtype=float)
+        K = _array(K, "K")
+        if K.ndim != 2:
+            raise ConfigError(f"K must have shape (m, n), got {K.shape}")
+        if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 1:
+            raise ConfigError(f"horizon must be a positive integer, got {horizon!r}")
         m = K.shape[0]
-        bb = np.zeros((horizon, m)) if b is None else np.broadcast_to(np.asarray(b, float), (horizon, m))
+        if b is None:
+            bb = np.zeros((horizon, m))
+        else:
+            bb = _array(b, "b")
+            try:
+                bb = np.broadcast_to(bb, (horizon, m))
+            except ValueError:
+                raise ConfigError(f"b must broadcast to {(horizon, m)}, got shape {bb.shape}") from None
         return cls(np.broadcast_to(K, (horizon,) + K.shape), bb, low, high)
+
+
+def _array(v: Any, what: str) -> np.ndarray:
+    """``v`` as a float array, or a ConfigError naming ``what`` (ragged lists, strings, None)."""
+    try:
+        return np.array(v, dtype=float)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{what} must be an array of numbers, got {type(v).__name__}") from None
+
+
+def _bound(v: Any, m: int, what: str) -> np.ndarray:
+    """An action bound: a number or m finite numbers."""
+    arr = _array(v, what)
+    if arr.shape not in ((), (1,), (m,)):
+        raise ConfigError(f"{what} must be a number or {m} numbers (one per action), got shape {arr.shape}")
+    arr = np.broadcast_to(arr, (m,)).copy()
+    if not np.all(np.isfinite(arr)):
+        raise ConfigError(f"{what}: action bounds must be finite, got {arr}")
+    return arr

@@ -3,32 +3,79 @@
 from __future__ import annotations
 
 import json
+import math
+import numbers
+import re
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 import sympy
 
+from velm.datafile import MAX_BRACKET_NESTING, bracket_nesting
 from velm.errors import ExpressionError, ModelError
-from velm.expr import check_names, expr_to_text, parse_arith, symbol
+from velm.expr import check_finite, check_names, expr_to_text, parse_arith, symbol
 
 __all__ = ["SymbolicModel"]
 
 _JSON_FORMAT = "velm.SymbolicModel/1"
 
 
+_NAME = re.compile(r"[A-Za-z_][A-Za-z_0-9]*\Z")
+
+
+def _names(v: Any, what: str, allow_empty: bool) -> tuple[str, ...]:
+    if isinstance(v, (str, bytes)) or not isinstance(v, Sequence) and not isinstance(v, np.ndarray):
+        raise ModelError(f"{what} must be a list of names, got {type(v).__name__}")
+    out = tuple(v)
+    if not out and not allow_empty:
+        raise ModelError(f"{what} must not be empty")
+    for n in out:
+        if not isinstance(n, str) or not _NAME.match(n) or n in {"and", "or", "not"}:
+            raise ModelError(f"{what}: {n!r} is not a usable name (letters, digits and '_'; not and/or/not)")
+    return out
+
+
+def _probability(v: Any, what: str) -> float | None:
+    if v is None:
+        return None
+    if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v) or not 0 <= v <= 1:
+        raise ModelError(f"{what} must be None or a number in [0, 1], got {v!r}")
+    return float(v)
+
+
 def _as_expr(e: Any, names: Sequence[str], what: str) -> sympy.Expr:
     if isinstance(e, str):
         expr = parse_arith(e, names)
-    elif isinstance(e, (int, float)):
-        expr = sympy.nsimplify(e) if isinstance(e, int) else sympy.Float(e)
+    elif isinstance(e, numbers.Real) and not isinstance(e, bool):
+        if isinstance(e, numbers.Integral):
+            expr = sympy.Integer(int(e))
+        elif math.isfinite(e):
+            expr = sympy.Float(float(e))
+        else:
+            raise ExpressionError(f"{what}: the constant {e!r} is not finite")
     elif isinstance(e, sympy.Basic):
         # re-symbolise so that plain Symbol('x') and the real symbol velm uses are the same variable
         expr = e.xreplace({s: symbol(str(s)) for s in e.free_symbols})
     else:
         raise ExpressionError(f"{what}: expected a string or a sympy expression, got {type(e).__name__}")
+    check_finite(expr, what)
     check_names(expr, names, what)
     return expr
+
+
+def _eps(v: Any, n: int) -> np.ndarray:
+    """eps as n finite non-negative doubles (a number is the same bound for every state)."""
+    try:
+        arr = np.asarray(v, dtype=float)
+    except (TypeError, ValueError):
+        raise ModelError(f"eps must be a number or a list of {n} numbers, got {v!r}") from None
+    if arr.shape not in ((), (1,), (n,)):
+        raise ModelError(f"eps must be a number or a list of {n} numbers (one per state), got shape {arr.shape}")
+    eps = np.broadcast_to(arr, (n,)).copy()
+    if not np.all(np.isfinite(eps)) or np.any(eps < 0):
+        raise ModelError(f"eps must be finite and non-negative per state, got {eps}")
+    return eps
 
 
 @dataclass
@@ -50,11 +97,13 @@ class SymbolicModel:
     meta: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        self.state_names = tuple(str(n) for n in self.state_names)
-        self.action_names = tuple(str(n) for n in self.action_names)
+        self.state_names = _names(self.state_names, "state_names", allow_empty=False)
+        self.action_names = _names(self.action_names, "action_names", allow_empty=True)
         names = [*self.state_names, *self.action_names]
         if len(set(names)) != len(names):
             raise ModelError(f"state and action names must be distinct, got {names}")
+        if isinstance(self.exprs, (str, bytes, sympy.Basic)) or not isinstance(self.exprs, (Sequence, np.ndarray)):
+            raise ModelError(f"exprs must be a list of expressions, one per state variable, got {type(self.exprs).__name__}")
         if len(self.exprs) != len(self.state_names):
             raise ModelError(
                 f"need one next-state expression per state variable ({len(self.state_names)}), got {len(self.exprs)}"
@@ -62,10 +111,12 @@ class SymbolicModel:
         self.exprs = tuple(
             _as_expr(e, names, f"expression for {n}'") for e, n in zip(self.exprs, self.state_names)
         )
-        eps = np.broadcast_to(np.asarray(self.eps, dtype=float), (len(self.state_names),)).copy()
-        if not np.all(np.isfinite(eps)) or np.any(eps < 0):
-            raise ModelError(f"eps must be finite and non-negative per state, got {eps}")
-        self.eps = eps
+        self.eps = _eps(self.eps, len(self.state_names))
+        self.delta = _probability(self.delta, "delta")
+        self.confidence = _probability(self.confidence, "confidence")
+        if not isinstance(self.meta, Mapping):
+            raise ModelError(f"meta must be a mapping, got {type(self.meta).__name__}")
+        self.meta = dict(self.meta)
         self._fn = None
         self._symbols = tuple(symbol(n) for n in names)
 
@@ -150,19 +201,33 @@ class SymbolicModel:
         for key in ("state_names", "action_names", "exprs", "eps"):
             if key not in d:
                 raise ModelError(f"model file is missing the field {key!r}")
+        if not isinstance(d["exprs"], list) or not all(isinstance(e, str) for e in d["exprs"]):
+            raise ModelError("model file field 'exprs': expected a list of expression strings")
+        meta = d.get("meta")
+        if meta is not None and not isinstance(meta, Mapping):
+            raise ModelError(f"model file field 'meta': expected an object, got {type(meta).__name__}")
         try:
             return cls(
                 d["state_names"], d["action_names"], list(d["exprs"]), d["eps"],
-                delta=d.get("delta"), confidence=d.get("confidence"), meta=dict(d.get("meta") or {}),
+                delta=d.get("delta"), confidence=d.get("confidence"), meta=dict(meta or {}),
             )
         except ExpressionError as exc:
             raise ModelError(f"model file has an unreadable expression: {exc}") from exc
 
     @classmethod
-    def from_json(cls, text: str) -> "SymbolicModel":
+    def from_json(cls, text: str | bytes) -> "SymbolicModel":
         """Read a model written by :meth:`to_json` (expressions are parsed, never evaluated)."""
+        if isinstance(text, bytes):
+            try:
+                text = text.decode("utf-8")
+            except UnicodeDecodeError as exc:
+                raise ModelError(f"model file is not UTF-8 text (byte {exc.start})") from None
+        if not isinstance(text, str):
+            raise ModelError(f"a model file's text must be a string, got {type(text).__name__}")
+        if bracket_nesting(text) > MAX_BRACKET_NESTING:
+            raise ModelError(f"model file is nested more than {MAX_BRACKET_NESTING} levels deep")
         try:
             d = json.loads(text)
-        except (json.JSONDecodeError, TypeError) as exc:
-            raise ModelError(f"model file is not valid JSON: {exc}") from exc
+        except (ValueError, RecursionError) as exc:  # JSONDecodeError, or an integer with too many digits
+            raise ModelError(f"model file is not valid JSON: {exc}") from None
         return cls.from_dict(d)
