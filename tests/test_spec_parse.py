@@ -291,3 +291,76 @@ def test_names_from_any_sequence():
 def test_non_string_text():
     with pytest.raises(SpecError, match="must be a string"):
         parse(3, ["x"])  # type: ignore[arg-type]
+
+
+# ------------------------------------------------------------------ limits: no input reaches a recursion limit
+from velm.expr import MAX_NESTING  # noqa: E402
+from velm.spec.parser import MAX_ATOMS, MAX_FORMULA_LENGTH  # noqa: E402
+
+DEEP = {
+    "parentheses": lambda k: "(" * k + "x <= 1" + ")" * k,
+    "not": lambda k: "not " * k + "x <= 1",
+    "signs": lambda k: "-" * k + "x <= 1",
+    "abs": lambda k: "abs(" * k + "x" + ")" * k + " <= 1",
+    "exponents": lambda k: "x" + "**1" * k + " <= 1",
+    "calls": lambda k: "max(" * k + "x" + ", 1)" * k + " <= 1",
+}
+
+
+@pytest.mark.parametrize("kind", sorted(DEEP))
+def test_nesting_limit_is_a_spec_error(kind):
+    for depth in (MAX_NESTING + 1, 1000):
+        with pytest.raises(SpecError, match="nested too deeply"):
+            parse(DEEP[kind](depth), ["x"])
+    with pytest.raises(SpecError, match="too long"):
+        parse(DEEP[kind](12_000), ["x"])
+    with pytest.raises(SpecError) as err:  # a long text is shown as a window around the position
+        parse(DEEP[kind](1000), ["x"])
+    assert len(str(err.value)) < 400 and err.value.position >= MAX_NESTING
+
+
+def test_nesting_at_the_limit_parses_with_most_of_the_stack_in_use():
+    """The deepest accepted formula needs under 400 Python frames: a caller may already use 600."""
+    import sys
+
+    def call_at_depth(n, fn):
+        return fn() if n == 0 else call_at_depth(n - 1, fn)
+
+    old = sys.getrecursionlimit()
+    sys.setrecursionlimit(1000)
+    try:
+        spec = call_at_depth(600, lambda: parse(DEEP["parentheses"](MAX_NESTING), ["x"]))
+        assert spec.holds([1.0]) and not spec.holds([1.5])
+        call_at_depth(600, lambda: parse(DEEP["not"](MAX_NESTING - 1), ["x"]))
+    finally:
+        sys.setrecursionlimit(old)
+
+
+def test_long_chains_need_no_recursion():
+    # a chain is a loop, not a nesting: 2000 terms are fine, and cancellation is still found
+    spec = parse(" + ".join(["x"] * 2000) + " <= 2000", ["x"])
+    assert spec.atoms[0].coeffs[0] == 2000.0
+    with pytest.raises(SpecError, match="too long"):
+        parse("x" + " + x" * MAX_FORMULA_LENGTH + " <= 1", ["x"])
+    with pytest.raises(SpecError, match="degree is too large"):
+        parse("*".join(["x"] * 100) + " <= 1", ["x"])
+    with pytest.raises(SpecError, match="too many terms"):
+        parse("(x + y + 1)**30 * (x - y + 2)**30 <= 1", ["x", "y"])
+    with pytest.raises(SpecError, match="too many distinct comparisons"):
+        parse(" and ".join(f"x <= {k}" for k in range(MAX_ATOMS + 1)), ["x"])
+
+
+@pytest.mark.parametrize("text,fragment", [
+    ("x <= " + "1" * 500, "at most 400 digits"),
+    ("x <= 1e999999999", "exponent of this number is out of range"),
+    ("x <= 1e401", "out of range"),
+    ("x <= 2**100000", "too large to compute exactly"),
+    ("x <= 9**9**9", "too large to compute exactly"),
+])
+def test_huge_numbers_are_refused_quickly(text, fragment):
+    import time
+
+    t0 = time.perf_counter()
+    with pytest.raises(SpecError, match=fragment):
+        parse(text, ["x"])
+    assert time.perf_counter() - t0 < 1.0

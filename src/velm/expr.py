@@ -354,16 +354,37 @@ def _literal(text: str, pos: int, error: Callable[[str, int], Exception]) -> Fra
     return value
 
 
+#: texts longer than this are shown as a window around the error position
+_SHOWN = 120
+
+
+def _excerpt(text: str, pos: int) -> tuple[str, int]:
+    """The part of ``text`` shown under an error message, and the caret's column in it."""
+    if len(text) <= _SHOWN:
+        return text, pos
+    start = max(0, min(pos - _SHOWN // 2, len(text) - _SHOWN))
+    shown = text[start:start + _SHOWN]
+    prefix = "..." if start > 0 else ""
+    suffix = "..." if start + _SHOWN < len(text) else ""
+    return prefix + shown + suffix, len(prefix) + pos - start
+
+
 def _expression_error(text: str) -> Callable[[str, int], Exception]:
     def make(message: str, pos: int) -> Exception:
-        return ExpressionError(f"{message}\n  {text}\n  {' ' * pos}^")
+        shown, col = _excerpt(text, pos)
+        return ExpressionError(f"{message}\n  {shown}\n  {' ' * col}^")
 
     return make
 
 
 def _spec_error(text: str) -> Callable[[str, int], Exception]:
     def make(message: str, pos: int) -> Exception:
-        return SpecError(message, text, pos)
+        if len(text) <= _SHOWN:
+            return SpecError(message, text, pos)
+        shown, col = _excerpt(text, pos)
+        err = SpecError(f"{message} (at character {pos})", shown, col)
+        err.text, err.position = text, pos
+        return err
 
     return make
 
