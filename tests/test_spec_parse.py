@@ -347,7 +347,7 @@ def test_long_chains_need_no_recursion():
     with pytest.raises(SpecError, match="too many terms"):
         parse("(x + y + 1)**30 * (x - y + 2)**30 <= 1", ["x", "y"])
     with pytest.raises(SpecError, match="too many distinct comparisons"):
-        parse(" and ".join(f"x <= {k}" for k in range(MAX_ATOMS + 1)), ["x"])
+        parse(" and ".join(f"x<={k}" for k in range(MAX_ATOMS + 1)), ["x"])
 
 
 @pytest.mark.parametrize("text,fragment", [
