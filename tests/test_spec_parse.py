@@ -347,7 +347,9 @@ def test_long_chains_need_no_recursion():
     with pytest.raises(SpecError, match="too many terms"):
         parse("(x + y + 1)**30 * (x - y + 2)**30 <= 1", ["x", "y"])
     with pytest.raises(SpecError, match="too many distinct comparisons"):
-        parse(" and ".join(f"x<={k}" for k in range(MAX_ATOMS + 1)), ["x"])
+        # each comparison with four abs terms expands into 16 atoms
+        many = " and ".join(f"abs(x-{k})+abs(y-{k})+abs(x+y-{k})+abs(x-y-{k})<={k}" for k in range(MAX_ATOMS // 16 + 1))
+        parse(many, ["x", "y"])
 
 
 @pytest.mark.parametrize("text,fragment", [
