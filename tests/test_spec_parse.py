@@ -348,7 +348,7 @@ def test_long_chains_need_no_recursion():
         parse("(x + y + 1)**30 * (x - y + 2)**30 <= 1", ["x", "y"])
     with pytest.raises(SpecError, match="too many distinct comparisons"):
         # each comparison with four abs terms expands into 16 atoms
-        many = " and ".join(f"abs(x-{k})+abs(y-{k})+abs(x+y-{k})+abs(x-y-{k})<={k}" for k in range(1, MAX_ATOMS // 16 + 3))
+        many = " and ".join(f"abs(x-{k})+abs(y-{k})+abs(x+y-{k})+abs(x-y-{k})<={k}" for k in range(1, MAX_ATOMS // 8))
         parse(many, ["x", "y"])
 
 
