@@ -356,8 +356,9 @@ def test_long_chains_need_no_recursion():
     ("x <= " + "1" * 500, "at most 400 digits"),
     ("x <= 1e999999999", "exponent of this number is out of range"),
     ("x <= 1e401", "out of range"),
-    ("x <= 2**100000", "too large to compute exactly"),
-    ("x <= 9**9**9", "too large to compute exactly"),
+    ("x <= 2**100000", "too large"),
+    ("x <= 9**9**9", "too large"),
+    ("x <= (3/2)**64**64", "too large"),
 ])
 def test_huge_numbers_are_refused_quickly(text, fragment):
     import time
