@@ -179,3 +179,127 @@ def test_constants_are_exact_rationals():
 
     e = card("pendulum").dynamics_exprs()[0]
     assert any(isinstance(a, sympy.Rational) and a == sympy.Rational(1, 50) for a in e.atoms(sympy.Rational))
+
+
+# ------------------------------------------------------------------ hostile cards: clear errors, quickly
+import time  # noqa: E402
+
+from velm.benchmarks.card import MAX_HORIZON  # noqa: E402
+
+HOSTILE = [
+    ("name", "../escaped", "expected a simple name"),
+    ("name", "a/b", "expected a simple name"),
+    ("name", "", "expected a simple name"),
+    ("name", "x" * 65, "expected a simple name"),
+    ("name", 7, "expected a simple name"),
+    ("horizon", 1_000_000_000, f"at most {MAX_HORIZON}"),
+    ("horizon", True, "positive integer"),
+    ("horizon", 0, "positive integer"),
+    ("dynamics.q", "q + 9**9**9", "too large"),
+    ("dynamics.q", "q + p**100000", "too large"),
+    ("dynamics.q", "q + 2**(10**9/3)", "too large"),
+    ("dynamics.q", "q + 1e999999999", "out of range"),
+    ("dynamics.q", "q + " + "1" * 5000, "at most 400 digits"),
+    ("dynamics.q", "q + p/(k - 4)", "dynamics.q"),  # k = 4: a constant division by zero (zoo)
+    ("dynamics.q", "q + log(k - 4)", "not finite"),
+    ("dynamics.q", "q + sqrt(c - 1)", "not real"),
+    ("dynamics.q", "(" * 100 + "q" + ")" * 100, "nested too deeply"),
+    ("dynamics.q", "q" + " + p" * 5000, "too long"),
+    ("dynamics.q", ["q"], "expected an expression string"),
+    ("dynamics.q", True, "expected an expression string"),
+    ("dynamics.q", float("nan"), "finite"),
+    ("define.acc", {"a": 1}, "expected an expression string"),
+    ("define.acc", "1/(c - 0.5)", "define.acc"),
+    ("reward", "1/(k - 4)", "field 'reward'"),
+    ("reward", ["x"], "expected an expression string"),
+    ("safe", "1 <= 0", "false in every state"),
+    ("safe", "p <= 1 and 2 < 1", "false in every state"),
+    ("safe", "p >= 5", "false at the centre"),
+    ("safe", "p <= 0.1", "false at the corner"),
+    ("safe", "p < 0.2", "false at the corner"),
+    ("safe", 3, "expected a formula string"),
+    ("dt", 10**400, "finite"),
+    ("dt", [0.1], "expected a number"),
+    ("constants.k", 10**400, "finite"),
+    ("constants.k", None, "expected a number"),
+    ("initial.p", ["0", 1], "expected a number"),
+    ("initial.p", {"low": 0}, "expected [low, high]"),
+    ("action", [1, 2], "expected a mapping"),
+    ("action.names", "f", "non-empty list of names"),
+    ("action.low", float("-inf"), "finite"),
+    ("state", [f"s{i}" for i in range(65)], "at most 64 names"),
+    ("noise.n", {"kind": ["normal"], "scale": 1.0}, "'normal' or 'uniform'"),
+    ("noise.n", {"kind": "normal", "scale": float("nan")}, "finite"),
+    ("noise.n", "normal", "expected {kind"),
+    ("flags", {"far": 1}, "expected a condition string"),
+    ("flags", [1], "expected a mapping"),
+    ("state_clip", {"low": [-3, "a"], "high": 3}, "expected a number"),
+    ("allow_unsafe_initial", "yes", "expected true or false"),
+    ("description", 5, "expected a string"),
+]
+
+
+@pytest.mark.parametrize("path,value,fragment", HOSTILE, ids=[f"{p}:{f}" for p, _, f in HOSTILE])
+def test_hostile_cards_are_card_errors_quickly(path, value, fragment):
+    t0 = time.perf_counter()
+    with pytest.raises(CardError) as exc:
+        card_from_dict(_with(path, value), source="my_card.yaml")
+    assert time.perf_counter() - t0 < 2.0
+    msg = str(exc.value)
+    assert fragment in msg, msg
+    assert msg.startswith("my_card.yaml")
+
+
+def test_non_string_keys_and_unknown_fields():
+    d = _base()
+    d[1] = "x"
+    d[None] = "y"
+    with pytest.raises(CardError, match="unknown field"):
+        card_from_dict(d)
+
+
+def test_initial_box_inside_the_safe_set_or_explicitly_allowed():
+    d = _base()
+    d["safe"] = "p <= 0.1"
+    d["allow_unsafe_initial"] = True
+    c = card_from_dict(d)  # allowed on request (as lalo does: its initial box lies in the unsafe box)
+    assert c.allow_unsafe_initial and card_from_dict(c.to_dict()).allow_unsafe_initial
+    d["safe"] = "1 <= 0"
+    with pytest.raises(CardError, match="false in every state"):  # never allowed
+        card_from_dict(d)
+    # the boundary is decided exactly: 0.2 is the rational 1/5 in the card and in the formula
+    d = _base()
+    d["safe"] = "p <= 0.1 + 0.1"
+    card_from_dict(d)
+
+
+@pytest.mark.parametrize("content,fragment", [
+    (b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR", "not UTF-8 text"),
+    (b"name: x\x00\n", "NUL"),
+    (b"\xff\xfe" + "name: x".encode("utf-16-le"), "not UTF-8 text"),
+    (b"name: [" * 200, "nested more than"),
+    ("".join(" " * i + "k:\n" for i in range(1200)).encode(), ""),  # deep block nesting: any CardError
+    (b"dt: 2020-13-45\n", "cannot be read"),
+    (b"horizon: " + b"1" * 5000 + b"\n", "cannot be read"),
+    (b"\t- : : [", "cannot be read"),
+    (b"", "mapping"),
+])
+def test_bad_card_files_name_the_file(tmp_path, content, fragment):
+    p = tmp_path / "bad.yaml"
+    p.write_bytes(content)
+    with pytest.raises(CardError) as exc:
+        load_card(p)
+    assert fragment in str(exc.value) and str(p) in str(exc.value)
+
+
+def test_bad_card_files_in_other_formats(tmp_path):
+    for suffix, content in ((".json", b'{"name": ' * 100), (".json", b'{"name": 1e999}'), (".toml", b"a = [" * 100),
+                            (".toml", b"name = \n"), (".json", b'[1, 2')):
+        p = tmp_path / f"bad{suffix}"
+        p.write_bytes(content)
+        with pytest.raises(CardError, match=str(p)):
+            load_card(p)
+    big = tmp_path / "big.yaml"
+    big.write_bytes(b"#" * 2_000_000)
+    with pytest.raises(CardError, match="larger than"):
+        load_card(big)
