@@ -65,3 +65,108 @@ def test_operon_model_round_trip():
 def test_malformed_json_is_a_clear_error(text, match):
     with pytest.raises(ModelError, match=match):
         SymbolicModel.from_json(text)
+
+
+# ------------------------------------------------------------------ every field checked, in code and in files
+from velm.errors import ConfigError, ExpressionError, VelmError  # noqa: E402
+from velm.control.linear import TimeVaryingLinear  # noqa: E402
+
+_GOOD = {"format": "velm.SymbolicModel/1", "state_names": ["x"], "action_names": ["u"], "exprs": ["x + u"],
+         "eps": [0.1], "delta": 0.01, "confidence": 0.99, "meta": {}}
+
+
+@pytest.mark.parametrize("field,value,match", [
+    ("state_names", "x", "state_names"),
+    ("state_names", [], "state_names"),
+    ("state_names", [1], "state_names"),
+    ("state_names", ["not"], "state_names"),
+    ("state_names", ["x y"], "state_names"),
+    ("action_names", {"u": 1}, "action_names"),
+    ("action_names", ["x"], "distinct"),
+    ("exprs", "x + u", "exprs"),
+    ("exprs", [1.5], "exprs"),
+    ("exprs", ["x", "u"], "one next-state expression"),
+    ("exprs", ["x/0"], "division by the constant zero"),
+    ("exprs", ["x + log(0)"], "not finite"),
+    ("exprs", ["(" * 200 + "x" + ")" * 200], "nested too deeply"),
+    ("eps", [float("nan")], "eps"),
+    ("eps", "abc", "eps"),
+    ("eps", [0.1, 0.2], "eps"),
+    ("eps", [[0.1]], "eps"),
+    ("eps", None, "eps"),
+    ("delta", 2.0, "delta"),
+    ("delta", "small", "delta"),
+    ("confidence", -0.5, "confidence"),
+    ("confidence", True, "confidence"),
+    ("meta", [1, 2], "meta"),
+])
+def test_every_model_field_is_checked(field, value, match):
+    with pytest.raises(ModelError, match=match):
+        SymbolicModel.from_dict({**_GOOD, field: value})
+
+
+@pytest.mark.parametrize("kwargs,error,match", [
+    ({"eps": float("inf")}, ModelError, "eps"),
+    ({"eps": -1e-3}, ModelError, "eps"),
+    ({"eps": [0.1, 0.2, 0.3]}, ModelError, "eps"),
+    ({"exprs": [float("nan")]}, ExpressionError, "not finite"),
+    ({"exprs": [object()]}, ExpressionError, "expected a string"),
+    ({"exprs": ["x <= 1"]}, ExpressionError, "not allowed"),
+    ({"delta": float("nan")}, ModelError, "delta"),
+    ({"state_names": ("x", "x")}, ModelError, "distinct"),
+])
+def test_constructor_checks(kwargs, error, match):
+    args = {"state_names": ["x"], "action_names": ["u"], "exprs": ["x + u"], "eps": 0.0, **kwargs}
+    with pytest.raises(error, match=match):
+        SymbolicModel(**args)
+
+
+def test_binary_and_deep_model_files():
+    for text in (b"\xff\xfe\x00", b"[" * 10_000, '{"a": ' * 100, '{"eps": ' + "1" * 5000 + "}", 5):
+        with pytest.raises(ModelError):
+            SymbolicModel.from_json(text)
+
+
+_CTRL = {"format": "velm.TimeVaryingLinear/1", "K": [[[1.0, 0.5]]], "b": [[0.0]], "low": [-1.0], "high": [1.0]}
+
+
+@pytest.mark.parametrize("field,value,match", [
+    ("K", [[[float("nan"), 0.5]]], "K"),
+    ("K", [[[1e309, 0.5]]], "K"),
+    ("K", [[1.0, 0.5]], "K must have shape"),
+    ("K", [[[1.0, 0.5], [1.0]]], "K must be an array"),
+    ("K", "abc", "K must be an array"),
+    ("K", [], "K must have shape"),
+    ("b", [[float("inf")]], "b:"),
+    ("b", [0.0, 1.0], "b must have shape"),
+    ("b", None, "b must"),
+    ("low", [2.0], "inverted"),
+    ("low", [float("nan")], "low"),
+    ("high", [1.0, 2.0], "high"),
+    ("high", "x", "high"),
+])
+def test_every_controller_field_is_checked(field, value, match):
+    d = {**_CTRL, field: value}
+    with pytest.raises(ConfigError, match=match):
+        TimeVaryingLinear.from_dict(d)
+
+
+def test_controller_files(tmp_path):
+    import json as _json
+
+    good = TimeVaryingLinear.from_dict(_CTRL)
+    good.save(tmp_path / "c.json")
+    assert np.array_equal(TimeVaryingLinear.load(tmp_path / "c.json").K, good.K)
+    for name, content in (("missing.json", None), ("bin.json", b"\x89PNG\x00\xff"), ("trunc.json", b'{"format": "velm'),
+                          ("deep.json", b"[" * 5000), ("list.json", b"[1]"),
+                          ("nokey.json", _json.dumps({"format": "velm.TimeVaryingLinear/1"}).encode())):
+        p = tmp_path / name
+        if content is not None:
+            p.write_bytes(content)
+        with pytest.raises(ConfigError, match=name):
+            TimeVaryingLinear.load(p)
+    with pytest.raises(ConfigError, match="horizon"):
+        TimeVaryingLinear.constant([[1.0]], 0, -1, 1)
+    with pytest.raises(ConfigError, match="K must have shape"):
+        TimeVaryingLinear.constant([1.0], 3, -1, 1)
+    assert issubclass(ConfigError, VelmError)
