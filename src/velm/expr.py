@@ -516,7 +516,13 @@ def to_sympy(node: Node, symbols: Mapping[str, sympy.Symbol], text: str = "", *,
             return sympy.And(*parts) if len(parts) > 1 else parts[0]
         raise error("expected a condition (a comparison)", n.pos)
 
-    return conv(node)
+    def checked(n: Node) -> sympy.Expr:
+        try:
+            return conv(n)
+        except (ValueError, TypeError, ArithmeticError) as exc:  # sympy refusing e.g. min() of a complex constant
+            raise error(f"this expression cannot be formed: {str(exc)[:200]}", n.pos) from None
+
+    return checked(node)
 
 
 def check_finite(expr: sympy.Basic, what: str) -> None:

@@ -1,0 +1,82 @@
+"""Fuzzing the formula and expression parsers: only velm errors, never eval, never a hang.
+
+Small by default (a few seconds); ``-m slow`` runs the large version (counts printed with ``-s``).
+"""
+
+from __future__ import annotations
+
+import random
+
+import pytest
+
+from fuzz_tools import Tally, assert_clean, check, mutate_text, random_arith, random_tokens
+from velm.benchmarks import card, names
+from velm.expr import parse_arith
+from velm.spec import parse
+
+STATE = ["x", "y", "theta"]
+SEED_FORMULAS = [card(n).spec for n in names()] + [
+    "abs(x) <= 1", "-1 <= x <= 1 and abs(y) < 2", "not (x > 1 or y < -1)", "(x - 1)**2 + y**2 <= 4",
+    "abs(x - y) + abs(x + y) <= 3 or theta >= 0.5", "2*x/3 - y <= 0.1", "x <= 1 or 2 <= 1",
+]
+
+
+def _formula(rng: random.Random) -> str:
+    def side():
+        if rng.random() < 0.3:
+            return random_arith(rng, STATE, depth=rng.randint(2, 5))
+        terms = [rng.choice(["x", "y", "abs(x)", "x**2", "y*theta", "2*theta", "0.4", "abs(x - y)", "-1.5", "x/3"])
+                 for _ in range(rng.randint(1, 3))]
+        return " + ".join(terms)
+
+    def cmp():
+        return f"{side()} {rng.choice(['<=', '<', '>=', '>', '=='])} {side()}"
+
+    parts = [cmp() for _ in range(rng.randint(1, 4))]
+    text = parts[0]
+    for p in parts[1:]:
+        text = f"{text} {rng.choice(['and', 'or'])} {'not ' if rng.random() < 0.2 else ''}({p})"
+    return text
+
+
+def _inputs(rng: random.Random, n: int):
+    for k in range(n):
+        kind = k % 4
+        if kind == 0:
+            yield _formula(rng)
+        elif kind == 1:
+            text = rng.choice(SEED_FORMULAS)
+            for _ in range(rng.randint(1, 4)):
+                text = mutate_text(rng, text, STATE)
+            yield text
+        elif kind == 2:
+            yield random_tokens(rng, STATE, rng.randint(1, 30))
+        else:
+            yield mutate_text(rng, _formula(rng), STATE)
+
+
+def _run(n: int, seed: int) -> tuple[Tally, Tally]:
+    rng = random.Random(seed)
+    formulas, expressions = Tally(), Tally()
+    names_of = {n: [*STATE, *card(n).state_names] for n in names()}
+    for text in _inputs(rng, n):
+        check(formulas, lambda t: parse(t, STATE), text)
+    for k, text in enumerate(_inputs(rng, n)):
+        # the same texts as card expressions (comparisons are only allowed inside where(...))
+        arith = text if k % 2 else random_arith(rng, STATE, depth=0)
+        check(expressions, lambda t: parse_arith(t, names_of["pendulum"]), arith)
+    return formulas, expressions
+
+
+def test_fuzz_formulas_and_expressions_small():
+    formulas, expressions = _run(300, seed=1)
+    assert_clean(formulas, "formulas")
+    assert_clean(expressions, "expressions")
+    assert formulas.accepted > 30 and formulas.refused > 30  # the generator reaches both outcomes
+
+
+@pytest.mark.slow
+def test_fuzz_formulas_and_expressions_large():
+    formulas, expressions = _run(10_000, seed=2)
+    assert_clean(formulas, "formulas")
+    assert_clean(expressions, "expressions")
