@@ -12,6 +12,7 @@ import copy
 import math
 import random
 import signal
+import sys
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -49,17 +50,30 @@ class _Timeout(BaseException):
 
 @contextlib.contextmanager
 def no_eval():
-    """Make ``eval``, ``exec`` and sympy's ``parse_expr`` raise while the block runs."""
+    """Make sympy's ``parse_expr`` (where ``sympify`` of a string ends) raise while the block runs, and
+    ``eval``/``exec`` of text called from velm's own code.
 
-    def forbidden(*args, **kwargs):
-        raise _Forbidden("eval/exec/parse_expr reached")
+    Library internals keep theirs: Python's import system and ``dataclasses`` exec generated code when sympy
+    imports a module lazily.
+    """
+    saved_eval, saved_exec, saved_parse = builtins.eval, builtins.exec, sympy_parser.parse_expr
 
-    saved = builtins.eval, builtins.exec, sympy_parser.parse_expr
-    builtins.eval = builtins.exec = sympy_parser.parse_expr = forbidden
+    def guard(original):
+        def call(source, *args, **kwargs):
+            caller = sys._getframe(1).f_globals.get("__name__", "")
+            if isinstance(source, (str, bytes)) and (caller == "velm" or caller.startswith("velm.")):
+                raise _Forbidden(f"{original.__name__} of text reached")
+            return original(source, *args, **kwargs)
+        return call
+
+    def no_parse(*args, **kwargs):
+        raise _Forbidden("sympy parse_expr reached")
+
+    builtins.eval, builtins.exec, sympy_parser.parse_expr = guard(saved_eval), guard(saved_exec), no_parse
     try:
         yield
     finally:
-        builtins.eval, builtins.exec, sympy_parser.parse_expr = saved
+        builtins.eval, builtins.exec, sympy_parser.parse_expr = saved_eval, saved_exec, saved_parse
 
 
 def _alarm(signum, frame):

@@ -521,6 +521,9 @@ def to_sympy(node: Node, symbols: Mapping[str, sympy.Symbol], text: str = "", *,
             return conv(n)
         except (ValueError, TypeError, ArithmeticError) as exc:  # sympy refusing e.g. min() of a complex constant
             raise error(f"this expression cannot be formed: {str(exc)[:200]}", n.pos) from None
+        except RecursionError:  # sympy's own evaluation of constants such as tan(exp(1e308)); not our nesting
+            raise error("sympy cannot decide this expression's constants (e.g. a function of a huge constant)",
+                        n.pos) from None
 
     return checked(node)
 
