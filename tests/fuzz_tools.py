@@ -50,11 +50,11 @@ class _Timeout(BaseException):
 
 @contextlib.contextmanager
 def no_eval():
-    """Make sympy's ``parse_expr`` (where ``sympify`` of a string ends) raise while the block runs, and
-    ``eval``/``exec`` of text called from velm's own code.
+    """Make sympy's ``parse_expr`` (where ``sympify`` of a string ends) and ``eval``/``exec`` of text called
+    from velm's own code raise while the block runs.
 
-    Library internals keep theirs: Python's import system and ``dataclasses`` exec generated code when sympy
-    imports a module lazily.
+    Module imports keep theirs: sympy imports some modules lazily, and those exec generated code
+    (``dataclasses``) or sympify their own constant names.
     """
     saved_eval, saved_exec, saved_parse = builtins.eval, builtins.exec, sympy_parser.parse_expr
 
@@ -67,6 +67,11 @@ def no_eval():
         return call
 
     def no_parse(*args, **kwargs):
+        frame = sys._getframe(1)
+        while frame is not None:  # sympy modules imported lazily sympify their own constants: allowed
+            if "importlib._bootstrap" in frame.f_code.co_filename:
+                return saved_parse(*args, **kwargs)
+            frame = frame.f_back
         raise _Forbidden("sympy parse_expr reached")
 
     builtins.eval, builtins.exec, sympy_parser.parse_expr = guard(saved_eval), guard(saved_exec), no_parse

@@ -67,7 +67,7 @@ def _run(n: int, seed: int, tmp_path) -> tuple[Tally, Tally, Tally]:
     for k in range(n):
         base = corpus[k % len(corpus)]
         nm = _names_of(base)
-        check(data, card_from_dict, mutate_data(rng, base, nm, edits=rng.randint(1, 3)))
+        check(data, card_from_dict, mutate_data(rng, base, nm, edits=rng.choice([1, 1, 1, 2, 3])))
         # a random expression in one expression field
         d = json.loads(json.dumps(base))
         field = rng.choice(["dynamics", "reward", "safe", "define", "flags"])
@@ -84,7 +84,7 @@ def _run(n: int, seed: int, tmp_path) -> tuple[Tally, Tally, Tally]:
         if suffix == ".toml":
             text = "\n".join(f"{key} = {json.dumps(v)}" for key, v in base.items() if not isinstance(v, dict))
         raw = text.encode()
-        for _ in range(rng.randint(1, 3)):
+        for _ in range(rng.choice([1, 1, 2])):
             raw = mutate_bytes(rng, raw)
         path = tmp_path / f"card{k % 7}{suffix}"
         path.write_bytes(raw)

@@ -170,3 +170,17 @@ def test_controller_files(tmp_path):
     with pytest.raises(ConfigError, match="K must have shape"):
         TimeVaryingLinear.constant([1.0], 3, -1, 1)
     assert issubclass(ConfigError, VelmError)
+
+
+def test_conditional_models_round_trip():
+    """where/min/and/or/not/== print in the parser's grammar (sympy's Piecewise and & | ~ do not parse)."""
+    m = SymbolicModel(["x"], ["a", "b"], ["where(x <= 0 and not (a > 1 or b == 2), x + a, x - b) + tanh(x)*min(a, b)",
+                                          "where(x < 1, where(x < 0, -x, x), 1)"][:1], [0.0])
+    back = SymbolicModel.from_json(m.to_json())
+    assert back.exprs == m.exprs
+    S = np.random.default_rng(0).normal(size=(200, 1))
+    A = np.random.default_rng(1).normal(size=(200, 2))
+    A[:20, 1] = 2.0
+    assert np.array_equal(m.predict(S, A), back.predict(S, A))
+    nested = SymbolicModel(["x"], [], ["where(x < 1, where(x < 0, -x, x), 1)"], 0.0)
+    assert SymbolicModel.from_json(nested.to_json()).exprs == nested.exprs

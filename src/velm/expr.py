@@ -28,6 +28,7 @@ from fractions import Fraction
 from typing import Callable, Iterable, Mapping, Sequence
 
 import sympy
+from sympy.printing.str import StrPrinter
 
 from velm.errors import ExpressionError, SpecError
 
@@ -564,6 +565,40 @@ def exact_floats(expr: sympy.Expr) -> sympy.Expr:
     return expr.xreplace(floats) if floats else expr
 
 
+class _TextPrinter(StrPrinter):
+    """sympy's string printer, with the conditional forms written in velm's grammar (where/and/or/not/==)."""
+
+    def _print_Piecewise(self, expr):
+        *pieces, (last, last_cond) = expr.args
+        if last_cond != sympy.true:
+            raise ExpressionError(f"cannot write {expr} as where(): its last piece has no 'otherwise' branch")
+        text = self._print(last)
+        for value, cond in reversed(pieces):
+            text = f"where({self._print(cond)}, {self._print(value)}, {text})"
+        return text
+
+    def _print_And(self, expr):
+        return " and ".join(f"({self._print(a)})" for a in expr.args)
+
+    def _print_Or(self, expr):
+        return " or ".join(f"({self._print(a)})" for a in expr.args)
+
+    def _print_Not(self, expr):
+        return f"not ({self._print(expr.args[0])})"
+
+    def _print_Equality(self, expr):
+        return f"{self._print(expr.lhs)} == {self._print(expr.rhs)}"
+
+    def _print_Unequality(self, expr):
+        return f"not ({self._print(expr.lhs)} == {self._print(expr.rhs)})"
+
+    def _print_BooleanTrue(self, expr):
+        return "0 <= 0"
+
+    def _print_BooleanFalse(self, expr):
+        return "1 <= 0"
+
+
 def expr_to_text(expr: sympy.Expr) -> str:
     """Print ``expr`` so that :func:`parse_arith` reads back exactly the same function."""
-    return sympy.sstr(exact_floats(sympy.sympify(expr)), order="none")
+    return _TextPrinter({"order": "none"}).doprint(exact_floats(sympy.sympify(expr)))
