@@ -8,10 +8,12 @@ from __future__ import annotations
 import random
 
 import pytest
+import sympy
 
 from fuzz_tools import Tally, assert_clean, check, mutate_text, random_arith, random_tokens
 from velm.benchmarks import card, names
-from velm.expr import parse_arith
+from velm.errors import VelmError
+from velm.expr import expr_to_text, parse_arith
 from velm.spec import parse
 
 STATE = ["x", "y", "theta"]
@@ -64,8 +66,19 @@ def _run(n: int, seed: int) -> tuple[Tally, Tally]:
     for k, text in enumerate(_inputs(rng, n)):
         # the same texts as card expressions (comparisons are only allowed inside where(...))
         arith = text if k % 2 else random_arith(rng, STATE, depth=0)
-        check(expressions, lambda t: parse_arith(t, names_of["pendulum"]), arith)
+        check(expressions, lambda t: _round_trip(t, names_of["pendulum"]), arith)
     return formulas, expressions
+
+
+def _round_trip(text: str, names: list[str]) -> None:
+    """An accepted expression prints (as in a model file) into text that parses back to the same expression."""
+    e = parse_arith(text, names)
+    printed = expr_to_text(e)
+    try:
+        again = parse_arith(printed, names)
+    except VelmError as exc:
+        raise AssertionError(f"printed text does not parse back: {printed!r}: {exc}") from None
+    assert again == e or sympy.simplify(again - e) == 0, (expr_to_text(e), e, again)
 
 
 def test_fuzz_formulas_and_expressions_small():

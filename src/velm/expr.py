@@ -88,6 +88,7 @@ MAX_POWER_BITS = 1 << 16
 
 _DOUBLE_MAX = Fraction(sys.float_info.max)
 _DOUBLE_MAX_SYMPY = sympy.Rational(_DOUBLE_MAX.numerator)
+_LITERAL_BOUND = 10**MAX_LITERAL_DIGITS
 _OR, _AND, _NOT, _CMP = 1, 2, 3, 4
 _COMPARISONS = {"<=", "<", ">=", ">", "=="}
 _BINARY_LEVEL = {**{c: _CMP for c in _COMPARISONS}, "+": 5, "-": 5, "*": 6, "/": 6}
@@ -341,7 +342,7 @@ _LITERAL = re.compile(r"(?P<int>\d*)\.?(?P<frac>\d*)(?:[eE](?P<exp>[+-]?\d+))?\Z
 
 
 def _literal(text: str, pos: int, error: Callable[[str, int], Exception]) -> Fraction:
-    """The exact value of a number literal, refusing ones too long or too large for double precision."""
+    """The exact value of a number literal, refusing ones with too many digits or too large an exponent."""
     m = _LITERAL.match(text)
     digits = len(m.group("int")) + len(m.group("frac"))
     if digits > MAX_LITERAL_DIGITS:
@@ -349,10 +350,7 @@ def _literal(text: str, pos: int, error: Callable[[str, int], Exception]) -> Fra
     exp = m.group("exp")
     if exp is not None and (len(exp.lstrip("+-")) > 6 or abs(int(exp)) > MAX_LITERAL_DIGITS):
         raise error(f"the exponent of this number is out of range (at most {MAX_LITERAL_DIGITS} in magnitude)", pos)
-    value = Fraction(text)
-    if abs(value) > _DOUBLE_MAX:
-        raise error("this number is too large for double precision", pos)
-    return value
+    return Fraction(text)
 
 
 #: texts longer than this are shown as a window around the error position
@@ -533,7 +531,8 @@ def check_finite(expr: sympy.Basic, what: str) -> None:
     """Raise ExpressionError unless ``expr`` is a real expression whose constants are finite doubles.
 
     Refuses ``zoo``/``oo``/``nan`` (a constant division by zero, ``log(0)``), the imaginary unit
-    (``sqrt(-1)``) and exact constants beyond the double range (which would simulate as inf).
+    (``sqrt(-1)``), exact constants beyond the double range (which would simulate as inf) and exact constants
+    whose numerator or denominator has more than MAX_LITERAL_DIGITS digits (they could not be written back).
     """
     if not isinstance(expr, sympy.Expr):
         raise ExpressionError(f"{what} is not an arithmetic expression (got {type(expr).__name__})")
@@ -545,6 +544,9 @@ def check_finite(expr: sympy.Basic, what: str) -> None:
     for number in expr.atoms(sympy.Number):
         if abs(number) > _DOUBLE_MAX_SYMPY:
             raise ExpressionError(f"{what} has a constant too large for double precision")
+        if number.is_Rational and max(abs(int(number.p)), int(number.q)) >= _LITERAL_BOUND:
+            raise ExpressionError(f"{what} has an exact constant with more than {MAX_LITERAL_DIGITS} digits in its "
+                                  "numerator or denominator (it could not be written back as a number)")
 
 
 def check_names(expr: sympy.Expr, allowed: Sequence[str], what: str) -> None:
@@ -585,6 +587,9 @@ class _TextPrinter(StrPrinter):
 
     def _print_Not(self, expr):
         return f"not ({self._print(expr.args[0])})"
+
+    def _print_BooleanFunction(self, expr):  # ITE, Xor, Implies, Equivalent: as and/or/not
+        return f"({self._print(expr.to_nnf())})"
 
     def _print_Equality(self, expr):
         return f"{self._print(expr.lhs)} == {self._print(expr.rhs)}"
