@@ -303,3 +303,19 @@ def test_bad_card_files_in_other_formats(tmp_path):
     big.write_bytes(b"#" * 2_000_000)
     with pytest.raises(CardError, match="larger than"):
         load_card(big)
+
+
+@pytest.mark.parametrize("path", ["a\x00b.yaml", "x" * 5000 + ".yaml", 5, None])
+def test_unusable_paths_are_card_errors(path):
+    with pytest.raises(CardError):
+        load_card(path)
+
+
+def test_unusable_names_for_resolve_card():
+    from velm.benchmarks import resolve_card
+    from velm.errors import UnknownBenchmarkError
+
+    with pytest.raises(UnknownBenchmarkError):
+        resolve_card("x" * 5000)
+    with pytest.raises(CardError):
+        resolve_card("a\x00b.yaml")

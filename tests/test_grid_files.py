@@ -76,3 +76,9 @@ def test_run_refuses_bad_workers_before_writing(tmp_path):
         with pytest.raises(ConfigError, match="workers"):
             run(GOOD, tmp_path, workers=workers)
     assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("path", ["a\x00b.yaml", "x" * 5000 + ".yaml", 5, None])
+def test_unusable_paths_are_config_errors(path):
+    with pytest.raises(ConfigError):
+        load_grid(path)

@@ -9,12 +9,30 @@ from typing import Any
 
 import yaml
 
-__all__ = ["MAX_FILE_BYTES", "MAX_BRACKET_NESTING", "read_text_file", "bracket_nesting", "parse_data"]
+__all__ = ["MAX_FILE_BYTES", "MAX_BRACKET_NESTING", "existing_file", "is_file", "read_text_file", "bracket_nesting",
+           "parse_data"]
 
 #: the largest data file read (bytes)
 MAX_FILE_BYTES = 1_000_000
 #: the deepest nesting of [ ] and { } accepted (the parsers recurse on it)
 MAX_BRACKET_NESTING = 32
+
+
+def is_file(path: Any) -> bool:
+    """Whether ``path`` names an existing regular file; False (never an exception) for names the OS refuses."""
+    try:
+        return Path(path).is_file()
+    except (OSError, ValueError, TypeError):  # too long, NUL byte, not a path at all
+        return False
+
+
+def existing_file(path: Any, error: type[Exception], what: str) -> Path:
+    """``path`` as a Path to an existing file, or ``error`` saying why not."""
+    if not isinstance(path, (str, Path)):
+        raise error(f"the {what} must be a path, got {type(path).__name__}")
+    if not is_file(path):
+        raise error(f"no such {what}: {str(path)[:300]}")
+    return Path(path)
 
 
 def read_text_file(p: Path, error: type[Exception], what: str, max_bytes: int = MAX_FILE_BYTES) -> str:

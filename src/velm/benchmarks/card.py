@@ -30,7 +30,7 @@ import numpy as np
 import sympy
 import yaml
 
-from velm.datafile import parse_data, read_text_file
+from velm.datafile import existing_file, parse_data, read_text_file
 from velm.errors import CardError, ExpressionError, SpecError
 from velm.expr import check_finite, parse_arith, symbol
 
@@ -527,9 +527,7 @@ def _check_initial_box(card: Card) -> None:
 
 def load_card(path: str | Path) -> Card:
     """Read and validate a card from a ``.yaml``/``.yml``, ``.toml`` or ``.json`` file."""
-    p = Path(path)
-    if not p.is_file():
-        raise CardError(f"no such card file: {p}")
+    p = existing_file(path, CardError, "card file")
     if p.suffix not in (".yaml", ".yml", ".toml", ".json"):
         raise CardError(f"unknown card format {p.suffix!r}: use .yaml, .toml or .json", None, str(p))
     raw = parse_data(read_text_file(p, CardError, "card file"), p.suffix, CardError, str(p))

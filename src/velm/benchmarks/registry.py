@@ -11,6 +11,7 @@ from typing import Any
 import gymnasium as gym
 
 from velm.benchmarks.card import Card, load_card
+from velm.datafile import is_file
 from velm.errors import UnknownBenchmarkError
 
 __all__ = ["names", "card", "make", "gym_id", "register_all", "resolve_card"]
@@ -64,13 +65,12 @@ def resolve_card(name_or_path: str | Path | Card) -> Card:
     s = str(name_or_path)
     if s in _GYM_NAMES:
         return card(s)
-    p = Path(s)
-    if p.suffix in (".yaml", ".yml", ".toml", ".json") or p.exists():
-        return load_card(p)
+    if s.endswith((".yaml", ".yml", ".toml", ".json")) or is_file(s):
+        return load_card(s)
     close = difflib.get_close_matches(s, names(), n=1)
     hint = f" (did you mean {close[0]!r}?)" if close else ""
     raise UnknownBenchmarkError(
-        f"unknown benchmark {s!r}{hint}; built-ins: {', '.join(names())}; or give the path of a card file"
+        f"unknown benchmark {s[:100]!r}{hint}; built-ins: {', '.join(names())}; or give the path of a card file"
     )
 
 

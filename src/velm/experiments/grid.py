@@ -9,7 +9,7 @@ from typing import Any, Mapping
 
 
 from velm.benchmarks import resolve_card
-from velm.datafile import parse_data, read_text_file
+from velm.datafile import existing_file, parse_data, read_text_file
 from velm.errors import ConfigError, VelmError
 from velm.train.config import PRESETS, apply_overrides, preset
 
@@ -167,9 +167,7 @@ def grid_from_dict(raw: Mapping[str, Any]) -> Grid:
 
 def load_grid(path: str | Path) -> Grid:
     """Read a grid from YAML (or JSON); an unreadable, binary or garbled file is a ConfigError naming it."""
-    p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"no such grid file: {p}")
+    p = existing_file(path, ConfigError, "grid file")
     suffix = ".json" if p.suffix == ".json" else ".yaml"  # JSON is YAML too, but its own parser is stricter
     raw = parse_data(read_text_file(p, ConfigError, "grid file"), suffix, ConfigError, str(p))
     try:
