@@ -72,6 +72,9 @@ FUNCTIONS: dict[str, Callable[..., sympy.Expr]] = {
 }
 _ARITY = {"Abs": 1, "sin": 1, "cos": 1, "tan": 1, "exp": 1, "log": 1, "sqrt": 1, "abs": 1, "tanh": 1, "where": 3}
 _CONSTANTS = {"pi": sympy.pi, "E": sympy.E}
+#: the sympy function classes an expression may contain (what the grammar can write and the verifier encloses)
+_GRAMMAR_FUNCTIONS = (sympy.sin, sympy.cos, sympy.tan, sympy.exp, sympy.log, sympy.Abs, sympy.tanh, sympy.Min,
+                      sympy.Max, sympy.Piecewise)
 _KEYWORDS = {"and", "or", "not"}
 
 #: the longest text the parser reads (characters)
@@ -531,7 +534,7 @@ def check_finite(expr: sympy.Basic, what: str) -> None:
     """Raise ExpressionError unless ``expr`` is a real expression whose constants are finite doubles.
 
     Refuses ``zoo``/``oo``/``nan`` (a constant division by zero, ``log(0)``), the imaginary unit
-    (``sqrt(-1)``), exact constants beyond the double range (which would simulate as inf) and exact constants
+    (``sqrt(-1)``), functions sympy rewrote out of the grammar (``cos(sqrt(-9))`` is ``cosh(3)``), exact constants beyond the double range (which would simulate as inf) and exact constants
     whose numerator or denominator has more than MAX_LITERAL_DIGITS digits (they could not be written back).
     """
     if not isinstance(expr, sympy.Expr):
@@ -541,6 +544,10 @@ def check_finite(expr: sympy.Basic, what: str) -> None:
                               "log(0) or an infinite constant")
     if expr.has(sympy.I):
         raise ExpressionError(f"{what} is not real ({sympy.sstr(expr)[:200]}): e.g. sqrt or log of a negative constant")
+    other = sorted({type(f).__name__ for f in expr.atoms(sympy.Function) if not isinstance(f, _GRAMMAR_FUNCTIONS)})
+    if other:
+        raise ExpressionError(f"{what} simplifies to function(s) outside the grammar ({', '.join(other)}), "
+                              "e.g. cos of an imaginary constant becoming cosh: rewrite it")
     for number in expr.atoms(sympy.Number):
         if abs(number) > _DOUBLE_MAX_SYMPY:
             raise ExpressionError(f"{what} has a constant too large for double precision")
