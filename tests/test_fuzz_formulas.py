@@ -86,3 +86,17 @@ def _round_trip(text: str, names: list[str]) -> None:
             a = np.broadcast_to(np.asarray(sympy.lambdify(syms, e, "numpy")(*points), dtype=float), (64,))
             b = np.broadcast_to(np.asarray(sympy.lambdify(syms, again, "numpy")(*points), dtype=float), (64,))
         assert np.allclose(a, b, equal_nan=True), (printed, e, again)
+
+
+def test_fuzz_formulas_and_expressions_small():
+    formulas, expressions = _run(300, seed=1)
+    assert_clean(formulas, "formulas")
+    assert_clean(expressions, "expressions")
+    assert formulas.accepted > 30 and formulas.refused > 30  # the generator reaches both outcomes
+
+
+@pytest.mark.slow
+def test_fuzz_formulas_and_expressions_large():
+    formulas, expressions = _run(10_000, seed=2)
+    assert_clean(formulas, "formulas")
+    assert_clean(expressions, "expressions")
