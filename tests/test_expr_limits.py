@@ -91,3 +91,15 @@ def test_exact_constants_at_the_ends_of_the_double_range_still_parse():
     f = compile_exprs([tiny, huge], ["x"])
     assert [float(v) for v in f(1.0)] == [5e-324, 1.7976931348623157e308]
     assert parse_arith("2**1000 / 2**999", ["x"]) == 2
+
+
+def test_where_inside_a_condition_simulates_and_prints_back():
+    """sympy folds a where() inside a comparison into ITE, which lambdify's numpy code cannot run."""
+    from velm.expr import expr_to_text
+
+    e = parse_arith("where(where(x <= 0, 2, y) - y <= 1, x*y, 0.5)", ["x", "y"])
+    f = compile_exprs([e], ["x", "y"])
+    x, y = np.array([1.0, -1.0, 1.0]), np.array([2.0, 2.0, 0.5])
+    expected = np.where(np.where(x <= 0, 2, y) - y <= 1, x * y, 0.5)
+    np.testing.assert_array_equal(f(x, y)[0], expected)
+    assert parse_arith(expr_to_text(e), ["x", "y"]) == e

@@ -520,7 +520,7 @@ def to_sympy(node: Node, symbols: Mapping[str, sympy.Symbol], text: str = "", *,
 
     def checked(n: Node) -> sympy.Expr:
         try:
-            return conv(n)
+            return _plain_conditions(conv(n))
         except (ValueError, TypeError, ArithmeticError) as exc:  # sympy refusing e.g. min() of a complex constant
             raise error(f"this expression cannot be formed: {str(exc)[:200]}", n.pos) from None
         except RecursionError:  # sympy's own evaluation of constants such as tan(exp(1e308)); not our nesting
@@ -528,6 +528,17 @@ def to_sympy(node: Node, symbols: Mapping[str, sympy.Symbol], text: str = "", *,
                         n.pos) from None
 
     return checked(node)
+
+
+_COMPOUND_CONDITIONS = (sympy.ITE, sympy.Xor, sympy.Implies, sympy.Equivalent)
+
+
+def _plain_conditions(expr: sympy.Basic) -> sympy.Basic:
+    """Conditions with and/or/not only: sympy folds a where() inside a comparison into ITE, which numpy's
+    printer (lambdify) and the grammar cannot write."""
+    if isinstance(expr, sympy.Basic) and expr.has(*_COMPOUND_CONDITIONS):
+        return expr.replace(lambda x: isinstance(x, _COMPOUND_CONDITIONS), lambda x: x.to_nnf())
+    return expr
 
 
 def check_finite(expr: sympy.Basic, what: str) -> None:
