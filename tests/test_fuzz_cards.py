@@ -9,11 +9,13 @@ import json
 import random
 from importlib import resources
 
+import numpy as np
 import pytest
 import yaml
 
 from fuzz_tools import Tally, assert_clean, check, mutate_bytes, mutate_data, random_arith
 from velm.benchmarks import card_from_dict, load_card, names
+from velm.benchmarks.compiled import Dynamics, RewardFunction
 
 USER_CARDS = [
     """
@@ -60,6 +62,16 @@ def _names_of(d: dict) -> list[str]:
     return [str(s) for s in state] + ["u", "dt", "cost", "zeta"]
 
 
+def _load_and_simulate(d: dict) -> None:
+    """Load the card, compile its dynamics and reward, and take one step from the initial box's centre."""
+    c = card_from_dict(d)
+    dyn, reward = Dynamics(c), RewardFunction(c)
+    s = (c.init_low + c.init_high) / 2
+    a = (c.action_low + c.action_high) / 2
+    nxt = dyn(s, a)
+    reward(s, a, nxt, np.zeros(()))
+
+
 def _run(n: int, seed: int, tmp_path) -> tuple[Tally, Tally, Tally]:
     rng = random.Random(seed)
     corpus = _corpus()
@@ -77,7 +89,7 @@ def _run(n: int, seed: int, tmp_path) -> tuple[Tally, Tally, Tally]:
             d["reward"] = random_arith(rng, nm)
         else:
             d["safe"] = f"{random_arith(rng, nm)} <= {random_arith(rng, nm)}"
-        check(expressions, card_from_dict, d)
+        check(expressions, _load_and_simulate, d)
         # damaged files, in each format
         suffix = rng.choice([".yaml", ".json", ".toml"])
         text = yaml.safe_dump(base) if suffix == ".yaml" else json.dumps(base)
