@@ -61,7 +61,7 @@ def _inputs(rng: random.Random, n: int):
 def _run(n: int, seed: int) -> tuple[Tally, Tally]:
     rng = random.Random(seed)
     formulas, expressions = Tally(), Tally()
-    names_of = {n: [*STATE, *card(n).state_names] for n in names()}
+    names_of = {n: list(dict.fromkeys([*STATE, *card(n).state_names])) for n in names()}
     for text in _inputs(rng, n):
         check(formulas, lambda t: parse(t, STATE), text)
     for k, text in enumerate(_inputs(rng, n)):
