@@ -60,9 +60,12 @@ def no_eval():
 
     def guard(original):
         def call(source, *args, **kwargs):
-            caller = sys._getframe(1).f_globals.get("__name__", "")
+            frame = sys._getframe(1)
+            caller = frame.f_globals.get("__name__", "")
             if isinstance(source, (str, bytes)) and (caller == "velm" or caller.startswith("velm.")):
                 raise _Forbidden(f"{original.__name__} of text reached")
+            if not args and not kwargs:  # without namespaces eval/exec use the caller's: pass them on
+                return original(source, frame.f_globals, frame.f_locals)
             return original(source, *args, **kwargs)
         return call
 

@@ -21,8 +21,8 @@ from __future__ import annotations
 import math
 import re
 from collections import Counter
-from fractions import Fraction
 from dataclasses import dataclass, field
+from fractions import Fraction
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -231,8 +231,6 @@ def _exact(x: float) -> sympy.Expr:
     """A card number as the exact rational of its shortest decimal (0.02 means 1/50, not the double)."""
     if isinstance(x, int):
         return sympy.Integer(x)
-    from fractions import Fraction
-
     f = Fraction(repr(float(x)))
     return sympy.Rational(f.numerator, f.denominator)
 
