@@ -103,3 +103,14 @@ def test_where_inside_a_condition_simulates_and_prints_back():
     expected = np.where(np.where(x <= 0, 2, y) - y <= 1, x * y, 0.5)
     np.testing.assert_array_equal(f(x, y)[0], expected)
     assert parse_arith(expr_to_text(e), ["x", "y"]) == e
+
+
+def test_integers_beyond_int64_simulate():
+    """numpy makes an object array of a huge Python int, on which np.cos raises TypeError."""
+    from velm.model import SymbolicModel
+
+    e = parse_arith("x*cos(10**30) + exp(-(2**70))", ["x"])
+    value = compile_exprs([e], ["x"])(np.array([1.0, 2.0]))[0]
+    np.testing.assert_allclose(value, np.cos(1e30) * np.array([1.0, 2.0]))
+    m = SymbolicModel(["x"], ["u"], ["x*cos(10**30) + u"], 0.0)
+    np.testing.assert_allclose(m.predict(np.ones((2, 1)), np.ones((2, 1)))[:, 0], np.cos(1e30) + 1)

@@ -46,6 +46,8 @@ def test_good_grid_loads(tmp_path):
     ("per_benchmark", {"pendulum": [1]}, "'per_benchmark.pendulum'"),
     ("per_method", {"velm": "fast"}, "'per_method.velm'"),
     (3, "x", "unknown grid field"),
+    ("overrides", {7: 6}, "'overrides': keys must be strings"),
+    ("per_method", {"velm": {None: 1}}, "'per_method.velm': keys must be strings"),
 ])
 def test_bad_fields_name_the_field(field, value, fragment):
     with pytest.raises(ConfigError) as exc:

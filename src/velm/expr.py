@@ -579,6 +579,13 @@ def symbol(name: str) -> sympy.Symbol:
     return sympy.Symbol(name, real=True)
 
 
+def numpy_ready(expr: sympy.Expr) -> sympy.Expr:
+    """``expr`` with integers beyond int64 as 17-digit floats: numpy turns such a Python int into an object
+    array, on which ``np.exp`` and the other ufuncs raise TypeError (simulation only; the verifier is exact)."""
+    big = {i: sympy.Float(i, 17) for i in expr.atoms(sympy.Integer) if abs(i) >= 2**62}
+    return expr.xreplace(big) if big else expr
+
+
 def exact_floats(expr: sympy.Expr) -> sympy.Expr:
     """Replace every sympy Float by the exact rational of its shortest round-tripping decimal."""
     floats = {f: _number(Fraction(repr(float(f)))) for f in expr.atoms(sympy.Float)}

@@ -8,7 +8,7 @@ import numpy as np
 import sympy
 
 from velm.errors import ExpressionError
-from velm.expr import symbol
+from velm.expr import numpy_ready, symbol
 
 __all__ = ["compile_exprs", "Dynamics", "RewardFunction"]
 
@@ -21,7 +21,7 @@ def compile_exprs(exprs: Sequence[sympy.Expr], names: Sequence[str]):
     """
     syms = [symbol(n) for n in names]
     try:
-        return sympy.lambdify(syms, list(exprs), modules="numpy", cse=True)
+        return sympy.lambdify(syms, [numpy_ready(e) for e in exprs], modules="numpy", cse=True)
     except Exception as exc:  # sympy raises assorted types for unsupported constructs
         raise ExpressionError(f"cannot compile expressions {list(map(str, exprs))}: {exc}") from exc
 

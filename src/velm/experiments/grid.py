@@ -127,6 +127,15 @@ def _check_fields(raw: Any) -> None:
         for sub, v in (raw.get(key) or {}).items():
             if not isinstance(v, Mapping):
                 raise ConfigError(f"grid field '{key}.{sub}': expected a mapping of overrides, got {_short(v)}")
+            _check_keys(v, f"{key}.{sub}")
+        _check_keys(raw.get(key) or {}, key)
+    _check_keys(raw.get("overrides") or {}, "overrides")
+
+
+def _check_keys(mapping: Mapping, where: str) -> None:
+    bad = [k for k in mapping if not isinstance(k, str)]
+    if bad:
+        raise ConfigError(f"grid field '{where}': keys must be strings, got {_short(bad[0])}")
 
 
 def grid_from_dict(raw: Mapping[str, Any]) -> Grid:

@@ -14,7 +14,7 @@ import sympy
 
 from velm.datafile import MAX_BRACKET_NESTING, bracket_nesting
 from velm.errors import ExpressionError, ModelError
-from velm.expr import check_finite, check_names, expr_to_text, parse_arith, symbol
+from velm.expr import check_finite, check_names, expr_to_text, numpy_ready, parse_arith, symbol
 
 __all__ = ["SymbolicModel"]
 
@@ -136,7 +136,7 @@ class SymbolicModel:
 
     def _compiled(self):
         if self._fn is None:
-            self._fn = [sympy.lambdify(self.symbols, e, modules="numpy") for e in self.exprs]
+            self._fn = [sympy.lambdify(self.symbols, numpy_ready(e), modules="numpy") for e in self.exprs]
         return self._fn
 
     def predict(self, S: np.ndarray, A: np.ndarray) -> np.ndarray:
