@@ -116,7 +116,7 @@ class Card:
         out: dict[str, sympy.Expr] = {}
         for key, text in self.define.items():
             e = _parse_field(text, [*names, *out], f"define.{key}", self.source)
-            e = e.xreplace(consts).xreplace({symbol(k): v for k, v in out.items()})
+            e = _substitute(e, [consts, {symbol(k): v for k, v in out.items()}], f"define.{key}", self.source)
             out[key] = _finite(e, f"define.{key}", self.source)
         return out
 
@@ -128,7 +128,8 @@ class Card:
         exprs = []
         for s, text in zip(self.state_names, self.dynamics):
             e = _parse_field(text, names, f"dynamics.{s}", self.source)
-            exprs.append(_finite(e.xreplace(consts).xreplace(defs), f"dynamics.{s}", self.source))
+            e = _substitute(e, [consts, defs], f"dynamics.{s}", self.source)
+            exprs.append(_finite(e, f"dynamics.{s}", self.source))
         return tuple(exprs)
 
     def reward_expr(self) -> sympy.Expr:
@@ -140,7 +141,7 @@ class Card:
         ]
         e = _parse_field(self.reward, names, "reward", self.source)
         defs = {symbol(k): v.xreplace(prev) for k, v in self.definition_exprs().items()}
-        return _finite(e.xreplace(self._constant_map()).xreplace(defs), "reward", self.source)
+        return _finite(_substitute(e, [self._constant_map(), defs], "reward", self.source), "reward", self.source)
 
     def flag_exprs(self) -> dict[str, sympy.Expr]:
         """Each flag's condition as a 0/1 sympy Piecewise over the successor state."""
@@ -148,7 +149,8 @@ class Card:
         out = {}
         for key, text in self.flags.items():
             e = _parse_field(f"where({text}, 1, 0)", names, f"flags.{key}", self.source)
-            out[key] = _finite(e.xreplace(self._constant_map()), f"flags.{key}", self.source)
+            e = _substitute(e, [self._constant_map()], f"flags.{key}", self.source)
+            out[key] = _finite(e, f"flags.{key}", self.source)
         return out
 
     def spec_obj(self):
@@ -165,7 +167,8 @@ class Card:
         from velm.model.symbolic import SymbolicModel
 
         zero = {symbol(k): sympy.Integer(0) for k in self.noise}
-        exprs = [e.xreplace(zero) for e in self.dynamics_exprs()]
+        exprs = [_substitute(e, [zero], f"dynamics.{s} (noise set to 0)", self.source)
+                 for s, e in zip(self.state_names, self.dynamics_exprs())]
         return SymbolicModel(self.state_names, self.action_names, exprs, eps, meta={"source": f"card:{self.name}"})
 
     def make_reward(self):
@@ -253,6 +256,21 @@ def _expression_text(text: Any, where: str, source: str | None) -> str:
         raise CardError(f"the expression is too long ({len(text)} characters, at most {MAX_EXPRESSION_LENGTH})",
                         where, source)
     return text
+
+
+def _substitute(e: sympy.Expr, mappings: Sequence[Mapping], where: str, source: str | None) -> sympy.Expr:
+    """``e`` with the constants and definitions substituted; sympy evaluating the result may refuse it
+    (``min`` of a now complex constant) or recurse without end on huge constants: a CardError then."""
+    try:
+        for mapping in mappings:
+            e = e.xreplace(mapping)
+        return e
+    except (ValueError, TypeError, ArithmeticError) as exc:
+        raise CardError(f"with the constants substituted the expression cannot be formed: {str(exc)[:200]}",
+                        where, source) from None
+    except RecursionError:
+        raise CardError("with the constants substituted sympy cannot decide the expression's constants "
+                        "(a function of a huge constant?)", where, source) from None
 
 
 def _finite(e: sympy.Expr, where: str, source: str | None) -> sympy.Expr:

@@ -128,7 +128,7 @@ def _array(v: Any, what: str) -> np.ndarray:
     """``v`` as a float array, or a ConfigError naming ``what`` (ragged lists, strings, None)."""
     try:
         return np.array(v, dtype=float)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise ConfigError(f"{what} must be an array of numbers, got {type(v).__name__}") from None
 
 

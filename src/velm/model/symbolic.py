@@ -39,7 +39,7 @@ def _names(v: Any, what: str, allow_empty: bool) -> tuple[str, ...]:
 def _probability(v: Any, what: str) -> float | None:
     if v is None:
         return None
-    if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v) or not 0 <= v <= 1:
+    if isinstance(v, bool) or not isinstance(v, numbers.Real) or not 0 <= v <= 1 or not math.isfinite(v):
         raise ModelError(f"{what} must be None or a number in [0, 1], got {v!r}")
     return float(v)
 
@@ -68,7 +68,7 @@ def _eps(v: Any, n: int) -> np.ndarray:
     """eps as n finite non-negative doubles (a number is the same bound for every state)."""
     try:
         arr = np.asarray(v, dtype=float)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise ModelError(f"eps must be a number or a list of {n} numbers, got {v!r}") from None
     if arr.shape not in ((), (1,), (n,)):
         raise ModelError(f"eps must be a number or a list of {n} numbers (one per state), got shape {arr.shape}")
