@@ -212,6 +212,7 @@ HOSTILE = [
     ("define.acc", "1/(c - 0.5)", "define.acc"),
     ("reward", "1/(k - 4)", "field 'reward'"),
     ("reward", ["x"], "expected an expression string"),
+    ("reward", "min(sqrt(-dt), p)", "cannot be formed"),  # complex only once dt is substituted
     ("safe", "1 <= 0", "false in every state"),
     ("safe", "p <= 1 and 2 < 1", "false in every state"),
     ("safe", "p >= 5", "false at the centre"),

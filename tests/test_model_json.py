@@ -99,6 +99,8 @@ _GOOD = {"format": "velm.SymbolicModel/1", "state_names": ["x"], "action_names":
     ("confidence", -0.5, "confidence"),
     ("confidence", True, "confidence"),
     ("meta", [1, 2], "meta"),
+    ("delta", 10**400, "delta"),
+    ("eps", [10**400], "eps"),
 ])
 def test_every_model_field_is_checked(field, value, match):
     with pytest.raises(ModelError, match=match):
@@ -144,6 +146,7 @@ _CTRL = {"format": "velm.TimeVaryingLinear/1", "K": [[[1.0, 0.5]]], "b": [[0.0]]
     ("low", [float("nan")], "low"),
     ("high", [1.0, 2.0], "high"),
     ("high", "x", "high"),
+    ("K", [[[10**400, 0.5]]], "K must be an array"),
 ])
 def test_every_controller_field_is_checked(field, value, match):
     d = {**_CTRL, field: value}
