@@ -74,6 +74,7 @@ def test_long_sums_are_loops_and_fast():
     ("log(0)", "not finite"),
     ("sqrt(-1)*x", "not real"),
     ("10**400 * x", "too large for double precision"),
+    ("x*exp(exp(1e308))", "overflows double precision"),
     ("max(" + ", ".join(["x"] * 100) + ")", "too many arguments"),
     ("where(x, 1, 2)", "expected a condition"),
     ("x <= 1", "not allowed here"),

@@ -92,6 +92,7 @@ MAX_POWER_BITS = 1 << 16
 _DOUBLE_MAX = Fraction(sys.float_info.max)
 _DOUBLE_MAX_SYMPY = sympy.Rational(_DOUBLE_MAX.numerator)
 _LITERAL_BOUND = 10**MAX_LITERAL_DIGITS
+_EXP_MAX = sympy.Integer(710)  # exp(710) > the largest double
 _OR, _AND, _NOT, _CMP = 1, 2, 3, 4
 _COMPARISONS = {"<=", "<", ">=", ">", "=="}
 _BINARY_LEVEL = {**{c: _CMP for c in _COMPARISONS}, "+": 5, "-": 5, "*": 6, "/": 6}
@@ -501,7 +502,10 @@ def to_sympy(node: Node, symbols: Mapping[str, sympy.Symbol], text: str = "", *,
                 raise error(f"{n.fn}() takes {arity} argument(s), got {len(n.args)}", n.pos)
             if n.fn in {"min", "max", "Min", "Max"} and len(n.args) < 2:
                 raise error(f"{n.fn}() takes at least 2 arguments", n.pos)
-            return FUNCTIONS[n.fn](*[conv(a) for a in n.args])
+            args = [conv(a) for a in n.args]
+            if n.fn == "exp" and args[0].is_Rational and args[0] > _EXP_MAX:
+                raise error(f"exp of the constant {float(args[0]):.6g} overflows double precision", n.pos)
+            return FUNCTIONS[n.fn](*args)
         raise error("a comparison or connective is not allowed here (use where(cond, a, b))", n.pos)
 
     def cond_to_sympy(n: Node):
@@ -583,7 +587,10 @@ def numpy_ready(expr: sympy.Expr) -> sympy.Expr:
     """``expr`` with integers beyond int64 as 17-digit floats: numpy turns such a Python int into an object
     array, on which ``np.exp`` and the other ufuncs raise TypeError (simulation only; the verifier is exact)."""
     big = {i: sympy.Float(i, 17) for i in expr.atoms(sympy.Integer) if abs(i) >= 2**62}
-    return expr.xreplace(big) if big else expr
+    if not big:
+        return expr
+    with sympy.evaluate(False):  # exp(Float) would be evaluated at once, and exp(exp(10**30)) never ends
+        return expr.xreplace(big)
 
 
 def exact_floats(expr: sympy.Expr) -> sympy.Expr:

@@ -22,8 +22,15 @@ def compile_exprs(exprs: Sequence[sympy.Expr], names: Sequence[str]):
     syms = [symbol(n) for n in names]
     try:
         return sympy.lambdify(syms, [numpy_ready(e) for e in exprs], modules="numpy", cse=True)
-    except Exception as exc:  # sympy raises assorted types for unsupported constructs
-        raise ExpressionError(f"cannot compile expressions {list(map(str, exprs))}: {exc}") from exc
+    except (Exception, RecursionError) as exc:  # sympy raises assorted types for unsupported constructs
+        # (printing the expressions may itself fail on such input: name the first few characters only)
+        shown = []
+        for e in exprs:
+            try:
+                shown.append(sympy.sstr(e)[:80])
+            except (Exception, RecursionError):
+                shown.append("<unprintable>")
+        raise ExpressionError(f"cannot compile expressions {shown}: {str(exc)[:200]}") from None
 
 
 class Dynamics:
