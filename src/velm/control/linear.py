@@ -133,11 +133,11 @@ def _array(v: Any, what: str) -> np.ndarray:
 
 
 def _bound(v: Any, m: int, what: str) -> np.ndarray:
-    """An action bound: a number or m finite numbers."""
+    """An action bound: a number or m numbers, none NaN (±inf: that side is not clipped)."""
     arr = _array(v, what)
     if arr.shape not in ((), (1,), (m,)):
         raise ConfigError(f"{what} must be a number or {m} numbers (one per action), got shape {arr.shape}")
     arr = np.broadcast_to(arr, (m,)).copy()
-    if not np.all(np.isfinite(arr)):
-        raise ConfigError(f"{what}: action bounds must be finite, got {arr}")
+    if np.any(np.isnan(arr)):
+        raise ConfigError(f"{what}: action bounds must be numbers (±inf for no clipping), got {arr}")
     return arr
