@@ -218,6 +218,12 @@ def mutate_data(rng: random.Random, data: Any, names: list[str], edits: int = 1)
         for k in path[:-1]:
             parent = parent[k]
         key = path[-1]
+        value = parent[key]
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and rng.random() < 0.4:
+            # a mild edit, so that many mutants stay valid and reach the later checks
+            parent[key] = value * rng.choice([2, -1, 10, 0]) if isinstance(value, int) else value * rng.choice(
+                [0.5, 2.0, -1.0, 1.1, 10.0, 0.0])
+            continue
         kind = rng.randrange(6)
         if kind == 0:
             del parent[key]
