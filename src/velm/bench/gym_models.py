@@ -74,7 +74,8 @@ VARIANTS: dict[str, tuple[str, str]] = {
 #: the keys of every row (besides ``model``), in table order
 COLUMNS = (
     "env", "variant", "backend", "n_fit", "n_test_in", "n_test_out", "seconds", "nrmse_holdout", "nrmse_in",
-    "nrmse_out", "eps", "delta_M", "inside_in", "inside_out", "relearn_out", "worst_out_over_eps", "size", "terms",
+    "nrmse_out", "eps", "delta_M", "inside_in", "inside_out", "outside_out_per_dim", "relearn_out",
+    "worst_out_over_eps", "size", "terms",
 )
 
 
@@ -87,15 +88,18 @@ def gym_card(env: Any, case: GymCase) -> SimpleNamespace:
     )
 
 
-def variant_config(variant: str) -> tuple[str, LearnConfig]:
-    """The backend and the LearnConfig of a learner variant (see ``VARIANTS``)."""
+def variant_config(variant: str, eps_floor: float | None = None) -> tuple[str, LearnConfig]:
+    """The backend and the LearnConfig of a learner variant (see ``VARIANTS``); ``eps_floor`` replaces the
+    default relative floor on eps when given."""
     if variant == "sparse":
-        return "sparse", LearnConfig()
-    if variant == "operon":
-        return "operon", LearnConfig(operon=replace(OperonConfig(), n_threads=1))
-    if variant == "operon-medium":
-        return "operon", LearnConfig(operon=replace(OperonConfig.medium_preset(), n_threads=1))
-    raise KeyError(f"unknown learner variant {variant!r}; choose from {sorted(VARIANTS)}")
+        backend, cfg = "sparse", LearnConfig()
+    elif variant == "operon":
+        backend, cfg = "operon", LearnConfig(operon=replace(OperonConfig(), n_threads=1))
+    elif variant == "operon-medium":
+        backend, cfg = "operon", LearnConfig(operon=replace(OperonConfig.medium_preset(), n_threads=1))
+    else:
+        raise KeyError(f"unknown learner variant {variant!r}; choose from {sorted(VARIANTS)}")
+    return backend, cfg if eps_floor is None else cfg.with_(eps_floor=eps_floor)
 
 
 def expression_terms(model) -> list[int]:
@@ -123,6 +127,7 @@ def _test(model, tr: Any, card: Any) -> dict[str, Any]:
     return {
         "n": report.n, "nrmse": [float(x) for x in nrmse(model.predict(S, A), S2)],
         "inside": 1.0 - report.fraction, "relearn": bool(needs_relearn(report)),
+        "outside_per_dim": [int(x) for x in report.outside_per_dim],
         "worst_over_eps": float(np.max(residual.max(axis=0) / model.eps)) if len(idx) else float("nan"),
     }
 
@@ -133,15 +138,17 @@ def gym_model_rows(
     fit_episodes: int = 10,
     test_episodes: int = 5,
     seed: int = 0,
+    eps_floor: float | None = None,
 ) -> list[dict[str, Any]]:
     """Learn a model per environment and variant from ``fit_episodes`` random-policy episodes (seeds
     ``seed`` ...) and test it on ``test_episodes`` fresh random-policy episodes (seeds ``seed + 1000`` ...,
     in distribution) and as many episodes of the case's pumping policy (seeds ``seed + 2000`` ..., out of
-    distribution).
+    distribution). ``eps_floor`` overrides ``LearnConfig.eps_floor`` for every variant.
 
     Each row has the keys ``COLUMNS`` and ``model``: ``nrmse_*`` per dimension (held-out part of the fitting
     data, from ``model.meta``; in- and out-of-distribution test rows), ``eps`` per dimension, ``delta_M``,
-    ``inside_*`` (share of usable test transitions inside F in every dimension), ``relearn_out``
+    ``inside_*`` (share of usable test transitions inside F in every dimension), ``outside_out_per_dim``
+    (out-of-distribution transitions outside F, counted per dimension), ``relearn_out``
     (:func:`velm.model.needs_relearn` on the out-of-distribution report), ``worst_out_over_eps`` (largest
     out-of-distribution residual divided by eps, over dimensions), ``seconds`` (fit, bound included),
     ``size`` (expression nodes) and ``terms`` (per dimension, :func:`expression_terms`).
@@ -160,7 +167,7 @@ def gym_model_rows(
         test_out = collect(env, test_episodes, seed=seed + 2000, policy=case.ood_policy)
         env.close()
         for variant in variants:
-            backend, cfg = variant_config(variant)
+            backend, cfg = variant_config(variant, eps_floor)
             t0 = time.perf_counter()
             m = learn(fit, card, backend=backend, seed=seed, config=cfg)
             seconds = time.perf_counter() - t0
@@ -171,7 +178,8 @@ def gym_model_rows(
                 "nrmse_holdout": [float(x) for x in m.meta["nrmse_holdout"]],
                 "nrmse_in": tin["nrmse"], "nrmse_out": tout["nrmse"],
                 "eps": [float(x) for x in m.eps], "delta_M": float(m.delta),
-                "inside_in": tin["inside"], "inside_out": tout["inside"], "relearn_out": tout["relearn"],
+                "inside_in": tin["inside"], "inside_out": tout["inside"],
+                "outside_out_per_dim": tout["outside_per_dim"], "relearn_out": tout["relearn"],
                 "worst_out_over_eps": tout["worst_over_eps"],
                 "size": expression_size(m), "terms": expression_terms(m), "model": m,
             })
@@ -204,11 +212,12 @@ def format_rows(rows: Sequence[dict[str, Any]], markdown: bool = True) -> str:
         for r in rows
     ]
     head2 = ["env", "learner", "eps per dim", "delta_M", "N test in/out", "inside F in", "inside F out",
-             "worst out / eps", "relearn out"]
+             "outside out per dim", "worst out / eps", "relearn out"]
     body2 = [
         [short.get(r["env"], r["env"]), r["variant"], _fmt(r["eps"]), f"{r['delta_M']:.4f}",
          f"{r['n_test_in']}/{r['n_test_out']}", f"{100 * r['inside_in']:.1f} %", f"{100 * r['inside_out']:.1f} %",
-         f"{r['worst_out_over_eps']:.1f}", "yes" if r["relearn_out"] else "no"]
+         " ".join(str(k) for k in r["outside_out_per_dim"]), f"{r['worst_out_over_eps']:.1f}",
+         "yes" if r["relearn_out"] else "no"]
         for r in rows
     ]
     return _table(head1, body1, markdown) + "\n\n" + _table(head2, body2, markdown)
