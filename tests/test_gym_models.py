@@ -32,7 +32,7 @@ def test_rows_have_the_documented_columns_and_finite_numbers(rows):
     assert len(rows) == 1
     r = rows[0]
     assert set(r) == set(COLUMNS) | {"model"}
-    assert (r["env"], r["variant"], r["backend"]) == (CAR, "sparse", "sparse")
+    assert (r["env"], r["variant"], r["backend"], r["learn_seed"]) == (CAR, "sparse", "sparse", 0)
     assert r["n_fit"] == 3 * 999 and r["n_test_in"] > 1000 and r["n_test_out"] > 50
     for key in ("nrmse_holdout", "nrmse_in", "nrmse_out", "eps", "outside_out_per_dim", "terms"):
         assert len(r[key]) == 2, key
@@ -70,6 +70,6 @@ def test_pumping_policy_leaves_the_random_data(rows):
 def test_tables_and_expressions_print(rows):
     text = format_rows(rows)
     assert "inside F out" in text and "held-out NRMSE per dim" in text and "MountainCarC" in text
-    assert text.count("\n| MountainCarC | sparse |") == 2
+    assert text.count("\n| MountainCarC | sparse | 0 |") == 2
     expr = format_expressions(rows, width=60)
     assert "position' = " in expr and "velocity' = " in expr and "±" in expr

@@ -73,7 +73,7 @@ VARIANTS: dict[str, tuple[str, str]] = {
 
 #: the keys of every row (besides ``model``), in table order
 COLUMNS = (
-    "env", "variant", "backend", "n_fit", "n_test_in", "n_test_out", "seconds", "nrmse_holdout", "nrmse_in",
+    "env", "variant", "backend", "learn_seed", "n_fit", "n_test_in", "n_test_out", "seconds", "nrmse_holdout", "nrmse_in",
     "nrmse_out", "eps", "delta_M", "inside_in", "inside_out", "outside_out_per_dim", "relearn_out",
     "worst_out_over_eps", "size", "terms",
 )
@@ -139,11 +139,14 @@ def gym_model_rows(
     test_episodes: int = 5,
     seed: int = 0,
     eps_floor: float | None = None,
+    repeats: int = 1,
 ) -> list[dict[str, Any]]:
     """Learn a model per environment and variant from ``fit_episodes`` random-policy episodes (seeds
     ``seed`` ...) and test it on ``test_episodes`` fresh random-policy episodes (seeds ``seed + 1000`` ...,
     in distribution) and as many episodes of the case's pumping policy (seeds ``seed + 2000`` ..., out of
-    distribution). ``eps_floor`` overrides ``LearnConfig.eps_floor`` for every variant.
+    distribution). ``eps_floor`` overrides ``LearnConfig.eps_floor`` for every variant. Each variant is
+    learned ``repeats`` times on the same data, with ``learn(seed=seed + k)`` (another fit/held-out split and,
+    for operon, another GP seed): operon is time-bound, so its result also varies with the machine's load.
 
     Each row has the keys ``COLUMNS`` and ``model``: ``nrmse_*`` per dimension (held-out part of the fitting
     data, from ``model.meta``; in- and out-of-distribution test rows), ``eps`` per dimension, ``delta_M``,
@@ -168,24 +171,32 @@ def gym_model_rows(
         env.close()
         for variant in variants:
             backend, cfg = variant_config(variant, eps_floor)
-            t0 = time.perf_counter()
-            m = learn(fit, card, backend=backend, seed=seed, config=cfg)
-            seconds = time.perf_counter() - t0
-            tin, tout = _test(m, test_in, card), _test(m, test_out, card)
-            rows.append({
-                "env": env_id, "variant": variant, "backend": backend, "n_fit": len(fit),
-                "n_test_in": tin["n"], "n_test_out": tout["n"], "seconds": seconds,
-                "nrmse_holdout": [float(x) for x in m.meta["nrmse_holdout"]],
-                "nrmse_in": tin["nrmse"], "nrmse_out": tout["nrmse"],
-                "eps": [float(x) for x in m.eps], "delta_M": float(m.delta),
-                "inside_in": tin["inside"], "inside_out": tout["inside"],
-                "outside_out_per_dim": tout["outside_per_dim"], "relearn_out": tout["relearn"],
-                "worst_out_over_eps": tout["worst_over_eps"],
-                "size": expression_size(m), "terms": expression_terms(m), "model": m,
-            })
-            log.info("%s/%s: %.1fs, inside F in %.3f out %.3f", env_id, variant, seconds, tin["inside"],
-                     tout["inside"])
+            for k in range(repeats):
+                rows.append(_row(env_id, variant, backend, cfg, seed + k, fit, test_in, test_out, card))
     return rows
+
+
+def _row(env_id: str, variant: str, backend: str, cfg: LearnConfig, learn_seed: int, fit: Any, test_in: Any,
+         test_out: Any, card: Any) -> dict[str, Any]:
+    """Learn one model and test it (a row of :func:`gym_model_rows`)."""
+    t0 = time.perf_counter()
+    m = learn(fit, card, backend=backend, seed=learn_seed, config=cfg)
+    seconds = time.perf_counter() - t0
+    tin, tout = _test(m, test_in, card), _test(m, test_out, card)
+    row = {
+        "env": env_id, "variant": variant, "backend": backend, "learn_seed": learn_seed, "n_fit": len(fit),
+        "n_test_in": tin["n"], "n_test_out": tout["n"], "seconds": seconds,
+        "nrmse_holdout": [float(x) for x in m.meta["nrmse_holdout"]],
+        "nrmse_in": tin["nrmse"], "nrmse_out": tout["nrmse"],
+        "eps": [float(x) for x in m.eps], "delta_M": float(m.delta),
+        "inside_in": tin["inside"], "inside_out": tout["inside"],
+        "outside_out_per_dim": tout["outside_per_dim"], "relearn_out": tout["relearn"],
+        "worst_out_over_eps": tout["worst_over_eps"],
+        "size": expression_size(m), "terms": expression_terms(m), "model": m,
+    }
+    log.info("%s/%s seed %d: %.1fs, inside F in %.3f out %.3f", env_id, variant, learn_seed, seconds,
+             tin["inside"], tout["inside"])
+    return row
 
 
 def _fmt(values: Sequence[float]) -> str:
@@ -203,18 +214,18 @@ def _table(head: Sequence[str], body: Sequence[Sequence[str]], markdown: bool) -
 def format_rows(rows: Sequence[dict[str, Any]], markdown: bool = True) -> str:
     """Two tables: accuracy (NRMSE, N, seconds, size) and the bound (eps, delta_M, share inside F)."""
     short = {"Pendulum-v1": "Pendulum", "MountainCarContinuous-v0": "MountainCarC"}
-    head1 = ["env", "learner", "N fit", "fit s", "held-out NRMSE per dim", "test NRMSE in", "test NRMSE out",
+    head1 = ["env", "learner", "seed", "N fit", "fit s", "held-out NRMSE per dim", "test NRMSE in", "test NRMSE out",
              "size", "terms per dim"]
     body1 = [
-        [short.get(r["env"], r["env"]), r["variant"], str(r["n_fit"]), f"{r['seconds']:.1f}",
+        [short.get(r["env"], r["env"]), r["variant"], str(r["learn_seed"]), str(r["n_fit"]), f"{r['seconds']:.1f}",
          _fmt(r["nrmse_holdout"]), _fmt(r["nrmse_in"]), _fmt(r["nrmse_out"]), str(r["size"]),
          " ".join(str(t) for t in r["terms"])]
         for r in rows
     ]
-    head2 = ["env", "learner", "eps per dim", "delta_M", "N test in/out", "inside F in", "inside F out",
+    head2 = ["env", "learner", "seed", "eps per dim", "delta_M", "N test in/out", "inside F in", "inside F out",
              "outside out per dim", "worst out / eps", "relearn out"]
     body2 = [
-        [short.get(r["env"], r["env"]), r["variant"], _fmt(r["eps"]), f"{r['delta_M']:.4f}",
+        [short.get(r["env"], r["env"]), r["variant"], str(r["learn_seed"]), _fmt(r["eps"]), f"{r['delta_M']:.4f}",
          f"{r['n_test_in']}/{r['n_test_out']}", f"{100 * r['inside_in']:.1f} %", f"{100 * r['inside_out']:.1f} %",
          " ".join(str(k) for k in r["outside_out_per_dim"]), f"{r['worst_out_over_eps']:.1f}",
          "yes" if r["relearn_out"] else "no"]
@@ -227,7 +238,7 @@ def format_expressions(rows: Sequence[dict[str, Any]], width: int = 200) -> str:
     """Each learned model's equations (``model.pretty()``), every line cut to ``width`` characters."""
     out = []
     for r in rows:
-        out.append(f"{r['env']} / {r['variant']}:")
+        out.append(f"{r['env']} / {r['variant']} (seed {r['learn_seed']}):")
         for line in r["model"].pretty().splitlines():
             eq, sep, eps = line.rpartition("  ± ") if "  ± " in line else (line, "", "")
             if len(eq) > width:
