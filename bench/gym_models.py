@@ -25,7 +25,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fit-episodes", type=int, default=10)
     p.add_argument("--test-episodes", type=int, default=5)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--repeats", type=int, default=1, help="learn each variant this many times (seeds seed, seed+1, ...)")
+    p.add_argument("--repeats", type=int, default=1,
+                   help="learn each variant this many times (learn seeds seed, seed+1, ...)")
     p.add_argument("--eps-floor", type=float, help="relative floor on eps (default: LearnConfig's)")
     p.add_argument("--width", type=int, default=200, help="characters shown of each expression with -v")
     p.add_argument("--json", help="also write the rows (without the models) to this file")

@@ -10,6 +10,7 @@ import pytest
 
 from velm.bench.gym_models import CASES, COLUMNS, format_expressions, format_rows, gym_card, gym_model_rows
 from velm.benchmarks import collect
+from velm.errors import ConfigError
 
 CAR = "MountainCarContinuous-v0"
 
@@ -39,7 +40,8 @@ def test_rows_have_the_documented_columns_and_finite_numbers(rows):
     assert all(math.isfinite(x) for x in _numbers(r))
     assert 0 < r["delta_M"] < 1 and all(e > 0 for e in r["eps"]) and r["size"] > 0
     assert 0.0 <= r["inside_out"] <= 1.0
-    assert max(r["outside_out_per_dim"]) <= round((1 - r["inside_out"]) * r["n_test_out"]) <= sum(r["outside_out_per_dim"])
+    n_outside = round((1 - r["inside_out"]) * r["n_test_out"])
+    assert max(r["outside_out_per_dim"]) <= n_outside <= sum(r["outside_out_per_dim"])
 
 
 def test_eps_covers_fresh_in_distribution_transitions(rows):
@@ -52,7 +54,8 @@ def test_eps_covers_fresh_in_distribution_transitions(rows):
     fresh = collect(env, 2, seed=1000)
     keep = ~np.any((fresh.next_states <= card.state_clip_low) | (fresh.next_states >= card.state_clip_high), axis=1)
     m = r["model"]
-    inside = np.all(np.abs(fresh.next_states[keep] - m.predict(fresh.states[keep], fresh.actions[keep])) <= m.eps, axis=1)
+    residual = np.abs(fresh.next_states[keep] - m.predict(fresh.states[keep], fresh.actions[keep]))
+    inside = np.all(residual <= m.eps, axis=1)
     assert inside.size == r["n_test_in"]
     assert inside.mean() == pytest.approx(r["inside_in"])
 
@@ -73,3 +76,10 @@ def test_tables_and_expressions_print(rows):
     assert text.count("\n| MountainCarC | sparse | 0 |") == 2
     expr = format_expressions(rows, width=60)
     assert "position' = " in expr and "velocity' = " in expr and "±" in expr
+
+
+def test_unknown_environment_or_variant_is_refused():
+    with pytest.raises(ConfigError, match="Pendulum-v1"):
+        gym_model_rows(["CartPole-v1"], ["sparse"])
+    with pytest.raises(ConfigError, match="operon-medium"):
+        gym_model_rows([CAR], ["pysr"])

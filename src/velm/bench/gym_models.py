@@ -20,6 +20,7 @@ import numpy as np
 import sympy
 
 from velm.bench.model import expression_size
+from velm.errors import ConfigError
 from velm.model.config import LearnConfig, OperonConfig
 from velm.model.data import on_clip_bound
 from velm.model.learn import learn
@@ -54,27 +55,24 @@ class GymCase:
     state_names: tuple[str, ...]
     action_names: tuple[str, ...]
     ood_policy: Callable[[np.ndarray, int], np.ndarray]
-    ood_name: str
 
 
 CASES: dict[str, GymCase] = {
-    "Pendulum-v1": GymCase("Pendulum-v1", ("cos_th", "sin_th", "omega"), ("torque",), _pendulum_pump,
-                           "torque = 2 sign(omega)"),
-    "MountainCarContinuous-v0": GymCase("MountainCarContinuous-v0", ("position", "velocity"), ("force",),
-                                        _car_pump, "force = sign(velocity)"),
+    "Pendulum-v1": GymCase("Pendulum-v1", ("cos_th", "sin_th", "omega"), ("torque",), _pendulum_pump),
+    "MountainCarContinuous-v0": GymCase("MountainCarContinuous-v0", ("position", "velocity"), ("force",), _car_pump),
 }
 
-#: learner variants: label -> (backend, how the default LearnConfig is changed)
-VARIANTS: dict[str, tuple[str, str]] = {
-    "sparse": ("sparse", "default LearnConfig"),
-    "operon": ("operon", "default OperonConfig, n_threads=1"),
-    "operon-medium": ("operon", "OperonConfig.medium_preset(), n_threads=1"),
+#: learner variants: label -> (backend, LearnConfig); operon runs single-threaded (a shared 2-core machine)
+VARIANTS: dict[str, Callable[[], tuple[str, LearnConfig]]] = {
+    "sparse": lambda: ("sparse", LearnConfig()),
+    "operon": lambda: ("operon", LearnConfig(operon=replace(OperonConfig(), n_threads=1))),
+    "operon-medium": lambda: ("operon", LearnConfig(operon=replace(OperonConfig.medium_preset(), n_threads=1))),
 }
 
 #: the keys of every row (besides ``model``), in table order
 COLUMNS = (
-    "env", "variant", "backend", "learn_seed", "n_fit", "n_test_in", "n_test_out", "seconds", "nrmse_holdout", "nrmse_in",
-    "nrmse_out", "eps", "delta_M", "inside_in", "inside_out", "outside_out_per_dim", "relearn_out",
+    "env", "variant", "backend", "learn_seed", "n_fit", "n_test_in", "n_test_out", "seconds", "nrmse_holdout",
+    "nrmse_in", "nrmse_out", "eps", "delta_M", "inside_in", "inside_out", "outside_out_per_dim", "relearn_out",
     "worst_out_over_eps", "size", "terms",
 )
 
@@ -91,14 +89,9 @@ def gym_card(env: Any, case: GymCase) -> SimpleNamespace:
 def variant_config(variant: str, eps_floor: float | None = None) -> tuple[str, LearnConfig]:
     """The backend and the LearnConfig of a learner variant (see ``VARIANTS``); ``eps_floor`` replaces the
     default relative floor on eps when given."""
-    if variant == "sparse":
-        backend, cfg = "sparse", LearnConfig()
-    elif variant == "operon":
-        backend, cfg = "operon", LearnConfig(operon=replace(OperonConfig(), n_threads=1))
-    elif variant == "operon-medium":
-        backend, cfg = "operon", LearnConfig(operon=replace(OperonConfig.medium_preset(), n_threads=1))
-    else:
-        raise KeyError(f"unknown learner variant {variant!r}; choose from {sorted(VARIANTS)}")
+    if variant not in VARIANTS:
+        raise ConfigError(f"unknown learner variant {variant!r}; choose from {sorted(VARIANTS)}")
+    backend, cfg = VARIANTS[variant]()
     return backend, cfg if eps_floor is None else cfg.with_(eps_floor=eps_floor)
 
 
@@ -123,9 +116,10 @@ def _test(model, tr: Any, card: Any) -> dict[str, Any]:
     idx = np.flatnonzero(_usable(tr, card))
     S, A, S2 = tr.states[idx], tr.actions[idx], tr.next_states[idx]
     report = validity(model, tr, card)
-    residual = np.abs(S2 - model.predict(S, A))
+    pred = model.predict(S, A)
+    residual = np.abs(S2 - pred)
     return {
-        "n": report.n, "nrmse": [float(x) for x in nrmse(model.predict(S, A), S2)],
+        "n": report.n, "nrmse": [float(x) for x in nrmse(pred, S2)],
         "inside": 1.0 - report.fraction, "relearn": bool(needs_relearn(report)),
         "outside_per_dim": [int(x) for x in report.outside_per_dim],
         "worst_over_eps": float(np.max(residual.max(axis=0) / model.eps)) if len(idx) else float("nan"),
@@ -161,6 +155,11 @@ def gym_model_rows(
     from velm.benchmarks import collect
 
     rows = []
+    env_ids = list(env_ids)
+    unknown = [e for e in env_ids if e not in CASES] + [v for v in variants if v not in VARIANTS]
+    if unknown:
+        raise ConfigError(f"unknown environment(s) or learner variant(s) {unknown}; environments: "
+                          f"{sorted(CASES)}, variants: {sorted(VARIANTS)}")
     for env_id in env_ids:
         case = CASES[env_id]
         env = gym.make(env_id)
