@@ -110,7 +110,7 @@ _DELETE = object()
 BAD_CARDS = [
     # (field path, bad value, fragment of the message)
     ("colour", "blue", "unknown field(s) colour"),
-    ("dynamics", _DELETE, "field 'dynamics': is required"),
+    ("dynamics", _DELETE, "a problem card without dynamics cannot have them"),
     ("state", ["p", "p"], "names repeat"),
     ("state", ["p", "2q"], "not a usable name"),
     ("state", ["p", "cost"], "not a usable name"),

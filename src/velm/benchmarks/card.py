@@ -34,13 +34,15 @@ from velm.datafile import existing_file, parse_data, read_text_file
 from velm.errors import CardError, ExpressionError, SpecError
 from velm.expr import check_finite, parse_arith, symbol
 
-__all__ = ["Card", "NoiseSpec", "load_card", "card_from_dict"]
+__all__ = ["Card", "NoiseSpec", "load_card", "card_from_dict", "ENV_REWARD"]
 
 _FIELDS = {
     "name", "description", "state", "action", "dt", "horizon", "initial", "constants", "define", "noise",
     "dynamics", "safe", "reward", "state_clip", "flags", "allow_unsafe_initial",
 }
-_REQUIRED = ["name", "state", "action", "dt", "horizon", "initial", "dynamics", "safe", "reward"]
+_REQUIRED = ["name", "state", "action", "horizon", "initial", "safe", "reward"]
+#: the reward field value of a problem card whose reward is the environment's own
+ENV_REWARD = "env"
 _RESERVED = {"dt", "cost", "t", "pi", "E", "where", "and", "or", "not"}
 
 #: the longest horizon a card may ask for (steps per episode)
@@ -73,7 +75,7 @@ class Card:
     action_names: tuple[str, ...]
     action_low: np.ndarray
     action_high: np.ndarray
-    dt: float
+    dt: float | None
     horizon: int
     init_low: np.ndarray
     init_high: np.ndarray
@@ -104,14 +106,27 @@ class Card:
         """The initial box as an (n, 2) array."""
         return np.stack([self.init_low, self.init_high], axis=1)
 
+    @property
+    def has_dynamics(self) -> bool:
+        """False for a problem card: the dynamics are unknown and the transitions come from an environment."""
+        return bool(self.dynamics)
+
+    @property
+    def env_reward(self) -> bool:
+        """True when the reward is the environment's own (``reward: env``, problem cards only)."""
+        return self.reward.strip() == ENV_REWARD
+
+    def _dt(self) -> list[str]:
+        return [] if self.dt is None else ["dt"]
+
     def _constant_map(self) -> dict[sympy.Symbol, sympy.Expr]:
-        consts = {symbol("dt"): _exact(self.dt)}
+        consts = {} if self.dt is None else {symbol("dt"): _exact(self.dt)}
         consts.update({symbol(k): _exact(v) for k, v in self.constants.items()})
         return consts
 
     def definition_exprs(self) -> dict[str, sympy.Expr]:
         """The ``define`` entries as sympy over state, action and noise symbols (constants substituted)."""
-        names = [*self.state_names, *self.action_names, *self.noise, *self.constants, "dt"]
+        names = [*self.state_names, *self.action_names, *self.noise, *self.constants, *self._dt()]
         consts = self._constant_map()
         out: dict[str, sympy.Expr] = {}
         for key, text in self.define.items():
@@ -122,7 +137,11 @@ class Card:
 
     def dynamics_exprs(self) -> tuple[sympy.Expr, ...]:
         """Next-state expressions over state, action and noise symbols, with constants and definitions inlined."""
-        names = [*self.state_names, *self.action_names, *self.noise, *self.constants, "dt", *self.define]
+        if not self.has_dynamics:
+            raise CardError("this is a problem card without dynamics: its transitions come from an environment "
+                            "(velm.train(env, problem=card), velm train --env module:make_env --problem FILE)",
+                            "dynamics", self.source)
+        names = [*self.state_names, *self.action_names, *self.noise, *self.constants, *self._dt(), *self.define]
         consts = self._constant_map()
         defs = {symbol(k): v for k, v in self.definition_exprs().items()}
         exprs = []
@@ -137,15 +156,18 @@ class Card:
         prev = {symbol(s): symbol(f"prev_{s}") for s in self.state_names}
         names = [
             *self.state_names, *(f"prev_{s}" for s in self.state_names), *self.action_names, "cost",
-            *self.flags, *self.constants, "dt", *self.define,
+            *self.flags, *self.constants, *self._dt(), *self.define,
         ]
+        if self.env_reward:
+            raise CardError("the reward is the environment's own (reward: env): it has no expression; velm learns "
+                            "it from the real transitions (velm.model.reward)", "reward", self.source)
         e = _parse_field(self.reward, names, "reward", self.source)
         defs = {symbol(k): v.xreplace(prev) for k, v in self.definition_exprs().items()}
         return _finite(_substitute(e, [self._constant_map(), defs], "reward", self.source), "reward", self.source)
 
     def flag_exprs(self) -> dict[str, sympy.Expr]:
         """Each flag's condition as a 0/1 sympy Piecewise over the successor state."""
-        names = [*self.state_names, *self.constants, "dt"]
+        names = [*self.state_names, *self.constants, *self._dt()]
         out = {}
         for key, text in self.flags.items():
             e = _parse_field(f"where({text}, 1, 0)", names, f"flags.{key}", self.source)
@@ -204,10 +226,10 @@ class Card:
                 "low": self.action_low.tolist(),
                 "high": self.action_high.tolist(),
             },
-            "dt": self.dt,
+            "dt": self.dt,  # dropped below for a problem card without dt
             "horizon": self.horizon,
             "initial": {s: [float(lo), float(hi)] for s, lo, hi in zip(self.state_names, self.init_low, self.init_high)},
-            "dynamics": dict(zip(self.state_names, self.dynamics)),
+            "dynamics": dict(zip(self.state_names, self.dynamics)),  # dropped below for a problem card
             "safe": self.spec,
             "reward": self.reward,
         }
@@ -221,6 +243,10 @@ class Card:
             d["state_clip"] = {"low": self.state_clip_low.tolist(), "high": self.state_clip_high.tolist()}
         if self.flags:
             d["flags"] = dict(self.flags)
+        if not self.has_dynamics:
+            del d["dynamics"]
+        if self.dt is None:
+            del d["dt"]
         if self.allow_unsafe_initial:
             d["allow_unsafe_initial"] = True
         return d
@@ -378,8 +404,11 @@ def card_from_dict(raw: Mapping[str, Any], source: str | None = None) -> Card:
     if np.any(low > high):
         raise CardError(f"inverted bounds: low {low.tolist()} > high {high.tolist()}", "action", source)
 
-    dt = _number(raw["dt"], "dt", source)
-    if dt <= 0:
+    has_dynamics = raw.get("dynamics") is not None
+    if has_dynamics and raw.get("dt") is None:
+        raise CardError("is required (the time step of the dynamics)", "dt", source)
+    dt = None if raw.get("dt") is None else _number(raw["dt"], "dt", source)
+    if dt is not None and dt <= 0:
         raise CardError(f"must be positive, got {dt}", "dt", source)
     horizon = raw["horizon"]
     if isinstance(horizon, bool) or not isinstance(horizon, int) or not 1 <= horizon <= MAX_HORIZON:
@@ -436,13 +465,18 @@ def card_from_dict(raw: Mapping[str, Any], source: str | None = None) -> Card:
         dup = sorted(x for x, count in Counter(all_names).items() if count > 1)
         raise CardError(f"names used twice across state/action/constants/noise/define/flags: {dup}", None, source)
 
-    dynamics_raw = _mapping(raw, "dynamics", source, required=True)
-    missing = [s for s in state if s not in dynamics_raw]
-    extra = [k for k in dynamics_raw if k not in state]
-    if missing or extra:
-        raise CardError(f"needs one update expression per state variable; missing {missing}, unknown {extra}",
-                        "dynamics", source)
-    dynamics = tuple(_expression_text(dynamics_raw[s], f"dynamics.{s}", source) for s in state)
+    dynamics: tuple[str, ...] = ()
+    if has_dynamics:  # a problem card (no dynamics) gets its transitions from an environment
+        dynamics_raw = _mapping(raw, "dynamics", source, required=True)
+        missing = [s for s in state if s not in dynamics_raw]
+        extra = [k for k in dynamics_raw if k not in state]
+        if missing or extra:
+            raise CardError(f"needs one update expression per state variable; missing {missing}, unknown {extra}",
+                            "dynamics", source)
+        dynamics = tuple(_expression_text(dynamics_raw[s], f"dynamics.{s}", source) for s in state)
+    elif noise:
+        raise CardError("noise variables only enter dynamics; a problem card without dynamics cannot have them",
+                        "noise", source)
 
     clip_low = clip_high = None
     if raw.get("state_clip") is not None:
@@ -461,6 +495,9 @@ def card_from_dict(raw: Mapping[str, Any], source: str | None = None) -> Card:
     if not isinstance(safe, str):
         raise CardError("expected a formula string", "safe", source)
     reward = _expression_text(reward, "reward", source)
+    if reward.strip() == ENV_REWARD and has_dynamics:
+        raise CardError("'reward: env' (the environment's own reward) is for problem cards without dynamics; a "
+                        "card with dynamics states its reward as an expression", "reward", source)
     allow_unsafe_initial = raw.get("allow_unsafe_initial", False)
     if not isinstance(allow_unsafe_initial, bool):
         raise CardError(f"expected true or false, got {_short(allow_unsafe_initial)}", "allow_unsafe_initial", source)
@@ -473,8 +510,10 @@ def card_from_dict(raw: Mapping[str, Any], source: str | None = None) -> Card:
         flags={k: v for k, v in flags.items()}, allow_unsafe_initial=allow_unsafe_initial, source=source,
     )
     # parse everything now, so that a bad card fails at load time with the field named
-    card.dynamics_exprs()
-    card.reward_expr()
+    if card.has_dynamics:
+        card.dynamics_exprs()
+    if not card.env_reward:
+        card.reward_expr()
     card.flag_exprs()
     _check_initial_box(card)
     return card

@@ -15,10 +15,7 @@ import numpy as np
 
 from velm.errors import ConfigError
 
-__all__ = ["ProblemEnv", "ENV_REWARD"]
-
-#: the card's reward field value that means "the environment's own reward"
-ENV_REWARD = "env"
+__all__ = ["ProblemEnv"]
 
 
 def _box_shape(space: Any, what: str, n: int) -> None:
@@ -47,7 +44,7 @@ class ProblemEnv(gym.Wrapper):
             raise ConfigError(f"the card's action box [{card.action_low.tolist()}, {card.action_high.tolist()}] "
                               f"is not inside the environment's [{a_lo.tolist()}, {a_hi.tolist()}]")
         self.spec_formula = card.spec_obj()
-        self.env_reward = str(card.reward).strip() == ENV_REWARD
+        self.env_reward = bool(getattr(card, "env_reward", False))
         self.reward_fn = None if self.env_reward else card.make_reward()
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(n,), dtype=np.float64)
         self.action_space = gym.spaces.Box(card.action_low, card.action_high, dtype=np.float64)
@@ -70,7 +67,7 @@ class ProblemEnv(gym.Wrapper):
             k = int(np.argmax(out))
             raise ConfigError(
                 f"initial observation {s.tolist()} is outside the problem card's initial box: "
-                f"{self.card.state_names[k]} = {s[k]!r} not in [{lo[k]!r}, {hi[k]!r}]; widen 'initial' in the "
+                f"{self.card.state_names[k]} = {float(s[k])!r} not in [{float(lo[k])!r}, {float(hi[k])!r}]; widen 'initial' in the "
                 "card (the verification starts from that box)")
         self.state, self.t = s, 0
         if self.reward_fn is not None:
