@@ -136,7 +136,7 @@ def test_resume_after_sigkill(tmp_path):
 
 
 def test_early_stopping_waits_for_patience_evaluations_without_improvement():
-    from velm.train.loop import EarlyStopping
+    from velm.train.agent import EarlyStopping
 
     stop = EarlyStopping(patience=2)
     assert [stop.update(v) for v in (-50.0, -40.0, -30.0, -30.0, -20.0)] == [False] * 5
@@ -159,7 +159,7 @@ def test_config_overrides_and_errors():
         apply_overrides(cfg, {"sac.learning_rate": "fast"})
     with pytest.raises(ConfigError, match="unknown preset"):
         preset("pendulum", "huge")
-    with pytest.raises(ConfigError, match="method"):
+    with pytest.raises(ConfigError, match="unknown method"):
         apply_overrides(cfg, {"method": "ppo"})
 
 

@@ -93,12 +93,18 @@ def rollout(
     console.print(table)
 
 
+def _methods_help() -> str:
+    from velm.train.methods import describe
+
+    return describe()
+
+
 @app.command()
 def train(
     benchmark: str = typer.Argument("pendulum", help="A built-in name or a card file."),
     preset: str = typer.Option("quick", help="quick | paper"),
     seed: int = typer.Option(0),
-    method: str = typer.Option("velm", help="velm (shielded, Algorithm 1) | sac (unshielded baseline, real env)"),
+    method: str = typer.Option("velm", help=_methods_help()),
     set_: list[str] = typer.Option([], "--set", help="Override a config key: --set real_episodes=30 --set sac.learning_rate=1e-4"),
     out: str = typer.Option("runs", help="Directory under which the run directory is created."),
     resume: Optional[str] = typer.Option(None, help="Continue the run in this directory from its last checkpoint."),

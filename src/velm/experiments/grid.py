@@ -10,13 +10,14 @@ import yaml
 
 from velm.benchmarks import resolve_card
 from velm.errors import ConfigError, VelmError
+from velm.train.methods import names as method_names
 from velm.train.config import PRESETS, apply_overrides, preset
 
 __all__ = ["Grid", "Cell", "load_grid", "grid_from_dict"]
 
 _FIELDS = {"name", "benchmarks", "seeds", "methods", "preset", "overrides", "per_benchmark", "per_method",
            "backend", "workers", "ray_address", "retries"}
-METHODS = ("velm", "sac")
+METHODS = method_names()
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,7 @@
-"""Algorithm 1 end to end: run directories, metrics, checkpoints, resume, plots.
+"""Training methods over shared parts: run directories, real-episode recording, checkpoints, the SAC agent,
+metrics rows, summary and plots; one module per method in :mod:`velm.train.methods`.
 
-``velm.train(benchmark, ...)`` is :func:`velm.train.loop.train`: the package itself is callable, so that both
+``velm.train(benchmark, ...)`` is :func:`velm.train.driver.train`: the package itself is callable, so that both
 ``velm.train("pendulum")`` and ``velm.train.TrainConfig`` work.
 """
 
@@ -8,7 +9,7 @@ import sys as _sys
 import types as _types
 
 from velm.train.config import SACConfig, TrainConfig, apply_overrides, preset
-from velm.train.loop import RunResult, train
+from velm.train.driver import RunResult, train
 
 __all__ = ["RunResult", "SACConfig", "TrainConfig", "apply_overrides", "preset", "train"]
 

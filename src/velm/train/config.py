@@ -6,6 +6,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any, Mapping
 
 from velm.errors import ConfigError
+from velm.train import methods
 
 __all__ = ["SACConfig", "TrainConfig", "preset", "apply_overrides", "PRESETS"]
 
@@ -67,8 +68,8 @@ class TrainConfig:
     torch_threads: int = 1
 
     def __post_init__(self) -> None:
-        if self.method not in ("velm", "sac"):
-            raise ConfigError(f"method must be 'velm' or 'sac', got {self.method!r}")
+        if self.method not in methods.names():
+            raise ConfigError(f"unknown method {self.method!r}; methods: {', '.join(methods.names())}")
         if self.model_backend not in ("sparse", "operon"):
             raise ConfigError(f"model_backend must be 'sparse' or 'operon', got {self.model_backend!r}")
         if self.relearn not in ("on_invalid", "always"):

@@ -1,4 +1,5 @@
-"""Real-environment episodes: random (epoch 0) and shielded, with their transitions and counters."""
+"""Real-environment episodes, recorded with their transitions and counters: episodes a method drives itself
+(random, shielded) and episodes a stable-baselines3 agent drives while it learns."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import numpy as np
 
 from velm.benchmarks.rollout import Transitions
 
-__all__ = ["EpisodeResult", "run_episode"]
+__all__ = ["EpisodeResult", "run_episode", "random_episodes", "AgentEpisodeRecorder"]
 
 
 @dataclass
@@ -53,3 +54,66 @@ def run_episode(env: gym.Env, act: Callable[[np.ndarray, int], tuple[np.ndarray,
     tr = Transitions(np.array(S), np.array(A), np.array(S2), np.full(len(S), episode_index), np.array(T),
                      np.array(R, dtype=float), np.array(U, dtype=bool))
     return EpisodeResult(ret, unsafe, t, interventions, 0, tr)
+
+
+def random_episodes(ctx, episodes: int, phase: str = "random") -> None:
+    """Real episodes with uniform random actions (epoch 0 of a model-based method), recorded and counted,
+    until ``episodes`` real episodes exist."""
+    space = ctx.env.action_space
+    rng = ctx.rng
+    while ctx.state.episodes_done < episodes:
+        k = ctx.state.episodes_done
+        ep = run_episode(ctx.env, lambda s, t: (rng.uniform(space.low, space.high), False), ctx.next_episode_seed(), k)
+        ctx.record_episode(ep, phase)
+
+
+class AgentEpisodeRecorder:
+    """Turns stable-baselines3's step callbacks in the real env (one env) into recorded real episodes; the
+    callback stops the agent's ``learn`` once ``episodes`` episodes are recorded."""
+
+    def __init__(self, ctx, episodes: int, phase: str):
+        self.ctx, self.episodes, self.phase = ctx, episodes, phase
+        self.written = 0
+        self._clear()
+
+    def _clear(self) -> None:
+        self.ret, self.unsafe, self.steps = 0.0, 0, 0
+        self.S, self.A, self.S2, self.T, self.R, self.U = [], [], [], [], [], []
+
+    def callback(self):
+        from stable_baselines3.common.callbacks import BaseCallback
+
+        rec = self
+
+        class _Callback(BaseCallback):
+            def _on_step(self) -> bool:
+                info = self.locals["infos"][0]
+                new_obs = self.locals["new_obs"][0]
+                s2 = info.get("terminal_observation", new_obs)
+                # SB3 updates _last_obs after the callback: here it is still the state the action was taken in
+                rec.step(self.model._last_obs[0], info["action"], s2, float(self.locals["rewards"][0]),
+                         bool(info["unsafe"]))
+                if self.locals["dones"][0]:
+                    rec.flush()
+                return rec.written < rec.episodes
+
+        return _Callback()
+
+    def step(self, s, a, s2, r: float, unsafe: bool) -> None:
+        self.S.append(np.asarray(s, dtype=float))
+        self.A.append(np.asarray(a, dtype=float))
+        self.S2.append(np.asarray(s2, dtype=float))
+        self.T.append(self.steps)
+        self.R.append(r)
+        self.U.append(unsafe)
+        self.ret += r
+        self.unsafe += int(unsafe)
+        self.steps += 1
+
+    def flush(self) -> None:
+        k = self.ctx.state.episodes_done
+        tr = Transitions(np.array(self.S), np.array(self.A), np.array(self.S2), np.full(len(self.S), k),
+                         np.array(self.T), np.array(self.R), np.array(self.U, dtype=bool))
+        self.ctx.record_episode(EpisodeResult(self.ret, self.unsafe, self.steps, 0, 0, tr), self.phase)
+        self.written += 1
+        self._clear()

@@ -1,0 +1,133 @@
+"""The stable-baselines3 SAC agent's lifecycle: create, save and load it with its replay buffer, log into the
+run directory, train it on a learned model with early stopping, and feed it real transitions."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from velm.benchmarks import Transitions
+
+__all__ = ["EarlyStopping", "new_sac", "load_sac", "save_sac", "model_env", "train_on_model", "feed_replay"]
+
+_AGENT_FILE = "checkpoint/sac.zip"
+_REPLAY_FILE = "checkpoint/replay.pkl"
+
+
+class EarlyStopping:
+    """Stop after ``patience`` evaluations in a row without a new best return."""
+
+    def __init__(self, patience: int):
+        self.patience, self.best, self.stale = patience, None, 0
+
+    def update(self, value: float) -> bool:
+        """Record one evaluation; True when training should stop."""
+        if not np.isfinite(value):
+            self.stale += 1
+        elif self.best is None or value > self.best + 1e-9 * max(1.0, abs(self.best)):
+            self.best, self.stale = value, 0
+            return False
+        else:
+            self.stale += 1
+        return self.stale >= self.patience
+
+
+def _sac_kwargs(ctx) -> dict:
+    s = ctx.cfg.sac
+    return dict(learning_rate=s.learning_rate, buffer_size=s.buffer_size, batch_size=s.batch_size,
+                use_sde=s.use_sde, gamma=s.gamma, learning_starts=s.learning_starts, train_freq=s.train_freq,
+                gradient_steps=s.gradient_steps, policy_kwargs={"net_arch": list(s.net_arch)},
+                seed=ctx.cfg.seed, device="cpu", verbose=0)
+
+
+def _attach_logger(ctx, agent) -> None:
+    """SB3 logs into the run directory (one folder per process session), never into a temporary folder."""
+    from stable_baselines3.common.logger import configure
+
+    k = 0
+    while (ctx.rd.path / "sac_log" / f"session_{k}").exists():
+        k += 1
+    agent.set_logger(configure(str(ctx.rd.path / "sac_log" / f"session_{k}"), ["csv"]))
+
+
+def new_sac(ctx, env: Any):
+    """A fresh SAC agent on ``env`` with the run's settings and seed, logging into the run directory."""
+    from stable_baselines3 import SAC
+
+    agent = SAC("MlpPolicy", env, **_sac_kwargs(ctx))
+    _attach_logger(ctx, agent)
+    return agent
+
+
+def save_sac(ctx) -> None:
+    """Write the agent and its replay buffer into the checkpoint (atomically); nothing without an agent."""
+    if ctx.agent is None:
+        return
+    path = ctx.rd.path
+    ctx.agent.save(path / "checkpoint" / "sac.tmp.zip")
+    (path / "checkpoint" / "sac.tmp.zip").replace(path / _AGENT_FILE)
+    ctx.agent.save_replay_buffer(path / "checkpoint" / "replay.tmp.pkl")
+    (path / "checkpoint" / "replay.tmp.pkl").replace(path / _REPLAY_FILE)
+
+
+def load_sac(ctx, env: Any):
+    """The checkpointed agent attached to ``env`` (None when the checkpoint holds none)."""
+    if not ctx.rd.exists(_AGENT_FILE):
+        return None
+    from stable_baselines3 import SAC
+
+    agent = SAC.load(ctx.rd.path / _AGENT_FILE, env=env, device="cpu")
+    if ctx.rd.exists(_REPLAY_FILE):
+        agent.load_replay_buffer(ctx.rd.path / _REPLAY_FILE)
+    _attach_logger(ctx, agent)
+    return agent
+
+
+def model_env(ctx, model: Any, n_envs: int, seed: int):
+    """The vectorised learned-model environment (F = f plus noise in +-eps) of the run's card."""
+    from velm.model import VectorModelEnv
+
+    return VectorModelEnv(model, ctx.card, num_envs=n_envs, seed=seed)
+
+
+def train_on_model(ctx, model: Any, steps: int) -> float:
+    """Train ``ctx.agent`` (created on first use) on the learned model for up to ``steps`` model steps, with
+    early stopping on the model's deterministic evaluation return; returns the seconds spent."""
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    t0 = time.perf_counter()
+    s, epoch = ctx.cfg.sac, ctx.state.epoch
+    env = model_env(ctx, model, s.n_envs, ctx.cfg.seed + 7919 * epoch)
+    if ctx.agent is None:
+        ctx.agent = new_sac(ctx, env)
+    else:
+        ctx.agent.set_env(env)
+    eval_env = VecMonitor(model_env(ctx, model, 1, 10_007 + ctx.cfg.seed))
+    stopper, done = EarlyStopping(s.patience), 0
+    while done < steps:
+        chunk = min(s.eval_every, steps - done)
+        ctx.agent.learn(total_timesteps=chunk, reset_num_timesteps=False, progress_bar=False)
+        done += chunk
+        mean, _ = evaluate_policy(ctx.agent, eval_env, n_eval_episodes=s.eval_episodes, deterministic=True)
+        ctx.rd.event("sac_eval", epoch=epoch, steps=done, mean_return=float(mean))
+        ctx.progress({"kind": "sac", "epoch": epoch, "steps": done, "of": steps, "return": float(mean)})
+        if stopper.update(float(mean)):
+            ctx.rd.event("sac_early_stop", epoch=epoch, steps=done, best=stopper.best)
+            break
+    return time.perf_counter() - t0
+
+
+def feed_replay(ctx, tr: Transitions) -> None:
+    """Add real transitions to SAC's replay buffer (rows grouped by the buffer's number of envs)."""
+    buf, policy = ctx.agent.replay_buffer, ctx.agent.policy
+    k = buf.n_envs
+    card = ctx.card
+    for i in range(0, len(tr) - len(tr) % k, k):
+        sl = slice(i, i + k)
+        scaled = policy.scale_action(np.clip(tr.actions[sl], card.action_low, card.action_high))
+        dones = (tr.t[sl] == card.horizon - 1).astype(np.float32)
+        infos = [{"TimeLimit.truncated": bool(d)} for d in dones]
+        buf.add(tr.states[sl], tr.next_states[sl], scaled, tr.rewards[sl], dones, infos)

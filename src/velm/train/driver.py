@@ -1,0 +1,85 @@
+"""``velm.train``: resolve the configuration, create (or reopen) the run directory, run the method's loop,
+write the summary and the plots. Everything method-specific lives in :mod:`velm.train.methods`."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from velm.benchmarks import card_from_dict, resolve_card
+from velm.train import methods
+from velm.train.config import TrainConfig, apply_overrides, preset as make_preset
+from velm.train.context import ProgressFn, RunContext
+from velm.train.rundir import RunDir
+from velm.train.summary import summarize
+
+__all__ = ["train", "RunResult"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class RunResult:
+    """What a run leaves: its directory, the per-episode and per-epoch rows, and a summary."""
+
+    path: Path
+    config: TrainConfig
+    metrics: list[dict]
+    epochs: list[dict]
+    summary: dict
+
+
+def _card_of(cfg: TrainConfig):
+    card = resolve_card(cfg.benchmark)
+    return card.with_overrides(**cfg.card) if cfg.card else card
+
+
+def train(benchmark: str = "pendulum", preset: str = "quick", seed: int = 0, *, method: str = "velm",
+          out: str | Path = "runs", resume: str | Path | None = None, progress: ProgressFn | None = None,
+          plots: bool = True, run_dir: str | Path | None = None, **overrides: Any) -> RunResult:
+    """Run a training method (``method``: see :func:`velm.train.methods.names`) and return its rows and summary.
+
+    ``overrides`` are dotted config keys (``real_episodes=30``, ``**{"sac.steps_per_epoch": 500}``), applied by
+    :func:`velm.train.config.apply_overrides`. With ``resume`` the run in that directory continues from its last
+    checkpoint (its saved config is used). With ``run_dir`` the run is created at exactly that path, or resumed
+    there if it already holds a run (this is how an experiment grid names its cells).
+    """
+    if resume is None and run_dir is not None and (Path(run_dir) / "config.json").is_file():
+        resume = run_dir
+    if resume is not None:
+        rd = RunDir.open(resume)
+        saved = rd.read_config()
+        cfg = TrainConfig.from_dict(saved["config"])
+        card = card_from_dict(saved["card"])  # the card as it was, even if its file changed or moved
+    else:
+        cfg = make_preset(str(benchmark), preset, method=method, seed=seed)
+        cfg = apply_overrides(cfg, overrides)
+        card = _card_of(cfg)
+        if run_dir is not None:
+            rd = RunDir.create_at(run_dir)
+        else:
+            rd = RunDir.create(out, f"{card.name}-{cfg.method}-s{cfg.seed}")
+        rd.write_config(cfg.to_dict(), {"card": card.to_dict()})
+        rd.event("start", benchmark=card.name, method=cfg.method, seed=cfg.seed, preset=cfg.preset)
+    run = methods.get(cfg.method)(RunContext(cfg, card, rd, progress))
+    if resume is not None:
+        run.resume()
+    ctx = run.ctx
+    if not ctx.state.finished:
+        run.run()
+        ctx.state.finished = True
+        run.checkpoint()
+    summary = summarize(rd, cfg, shielded=run.shielded, stop_reason=ctx.state.stop_reason)
+    rd.write_json("summary.json", summary)
+    if plots:
+        from velm.train.plots import plot_run
+
+        try:
+            plot_run(rd, run)
+        except Exception as exc:  # a plot must never lose the results of a finished run
+            log.warning("plotting failed: %s", exc)
+            rd.event("plot_failed", error=str(exc))
+    rd.event("finished", **summary)
+    return RunResult(rd.path, cfg, rd.rows("metrics.csv"), rd.rows("epochs.csv"), summary)

@@ -1,0 +1,65 @@
+"""What a training method is: a loop over the shared parts of a run, with its own checkpointed state."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from typing import Any, ClassVar
+
+from velm.train import checkpoint
+from velm.train.context import RunContext
+
+__all__ = ["Method", "NoState"]
+
+
+@dataclass
+class NoState:
+    """The checkpointed state of a method that keeps nothing besides the shared counters."""
+
+
+class Method:
+    """One training method. Subclasses set ``name`` and ``State`` and write :meth:`run`, the method's loop read
+    top to bottom; they call :meth:`checkpoint` at the end of every epoch. :meth:`restore` brings back what
+    the method keeps outside ``state`` (models, agent, controller) after the shared parts were restored."""
+
+    name: ClassVar[str]
+    State: ClassVar[type] = NoState
+    #: whether the method's real episodes go through a shield (the summary then reports the intervention rate)
+    shielded: ClassVar[bool] = False
+
+    def __init__(self, ctx: RunContext):
+        self.ctx = ctx
+        self.state = self.initial_state()
+
+    # the objects the plots read
+    @property
+    def cfg(self):
+        return self.ctx.cfg
+
+    @property
+    def card(self):
+        return self.ctx.card
+
+    #: the verified controller whose boxes the plots draw (None: the method has none)
+    verified: Any = None
+
+    def initial_state(self) -> Any:
+        return self.State()
+
+    def checkpoint(self) -> None:
+        checkpoint.save(self.ctx, self.state)
+
+    def resume(self) -> None:
+        """Restore the last checkpoint of the run directory, if there is one."""
+        saved = checkpoint.restore_shared(self.ctx)
+        if saved is None:
+            return
+        own = {f.name for f in fields(self.State)}
+        self.state = self.State(**{k: v for k, v in saved.items() if k in own})
+        self.restore()
+        checkpoint.truncate_rows(self.ctx)
+
+    def restore(self) -> None:
+        """Reload what the method keeps outside its state (called by :meth:`resume`)."""
+
+    def run(self) -> None:
+        raise NotImplementedError

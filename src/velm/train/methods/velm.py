@@ -1,0 +1,215 @@
+"""Algorithm 1 of the paper: verified safe exploration.
+
+Epoch 0 plays ``random_episodes`` real episodes with uniform random actions (counted). Each later epoch:
+
+1. *model*: learn a symbolic model of the real data, again only when the data gathered since says the current
+   one is invalid (or every epoch with ``relearn=always``);
+2. *network*: train SAC on the learned-model environment;
+3. *shield*: distil the policy into a time-varying linear controller and verify it on the model (Algorithm 3);
+   a failed verification is logged, SAC trains another half epoch and the Taylor order is raised by one, up to
+   ``verify_retries`` times;
+4. *explore*: ``episodes_per_epoch`` real episodes through the shield built on the verified controller
+   (Algorithm 2). Without a controller verified on the current model the epoch explores nothing: after epoch 0
+   the real environment is only driven through a shield verified on the current model.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+from velm.benchmarks import Transitions
+from velm.train.agent import feed_replay, load_sac, model_env, train_on_model
+from velm.train.episodes import random_episodes, run_episode
+from velm.train.methods.base import Method
+from velm.train.records import Verification
+
+__all__ = ["Velm", "VelmState"]
+
+
+@dataclass
+class VelmState:
+    """What Algorithm 1 keeps between epochs (besides the shared counters)."""
+
+    model_index: int = -1               # models/model_<k>.json of the current model (-1: none yet)
+    fitted_on: int = 0                  # transitions the current model was learned from
+    verified_on_model: int = -1         # model index of the last verified controller (-1: none)
+    order: int = 4                      # Taylor-model order the next verification starts with
+
+
+class Velm(Method):
+    name = "velm"
+    State = VelmState
+    shielded = True
+
+    def __init__(self, ctx):
+        super().__init__(ctx)
+        self.model: Any = None          # the current SymbolicModel
+        self.verified: Any = None       # the controller verified on it (None: none yet, or the model changed)
+
+    def initial_state(self) -> VelmState:
+        return VelmState(order=self.ctx.cfg.order)
+
+    # ------------------------------------------------------------------ the loop
+    def run(self) -> None:
+        ctx, cfg = self.ctx, self.ctx.cfg
+        if ctx.state.epoch == 0:
+            random_episodes(ctx, cfg.random_episodes)
+            ctx.record_epoch({"note": "random actions", "verification": Verification.NOT_APPLICABLE,
+                              "order": self.state.order})
+            ctx.state.epoch = 1
+            self.checkpoint()
+        while ctx.state.episodes_done < cfg.real_episodes and ctx.state.epoch <= cfg.max_epochs:
+            self.epoch()
+
+    def epoch(self) -> None:
+        ctx, cfg, st, epoch = self.ctx, self.ctx.cfg, self.state, self.ctx.state.epoch
+        # 1. model
+        ctx.progress({"kind": "phase", "epoch": epoch, "phase": "model"})
+        model_s, relearned = self.learn_model()
+        if relearned:
+            self.verified = None  # a controller is verified for one model only
+        # 2. network
+        ctx.progress({"kind": "phase", "epoch": epoch, "phase": "network"})
+        network_s = train_on_model(ctx, self.model, cfg.sac.steps_per_epoch)
+        # 3. shield: distil and verify, retrying with more training and a higher order
+        shield_s, attempts, order = 0.0, 0, st.order
+        while True:
+            ctx.progress({"kind": "phase", "epoch": epoch, "phase": f"shield (order {order})"})
+            t0 = time.perf_counter()
+            result = self.distill(order)
+            shield_s += time.perf_counter() - t0
+            attempts += 1
+            if result.verified:
+                break
+            ctx.rd.event("verification_failed", epoch=epoch, attempt=attempts, order=order, reason=result.reason)
+            if attempts > cfg.verify_retries:
+                break
+            network_s += train_on_model(ctx, self.model, cfg.sac.steps_per_epoch // 2)
+            order = min(order + 1, cfg.max_order)
+        delta = self.model.delta
+        row = {"model_seconds": model_s, "network_seconds": network_s, "shield_seconds": shield_s,
+               "relearned": relearned, "eps_max": float(np.max(self.model.eps)), "delta_model": delta,
+               "confidence": self.model.confidence,
+               "theorem1_bound": (1.0 - delta) ** ctx.card.horizon if delta is not None else "",
+               "order": order}
+        # 4. explore through the shield
+        if result.verified:
+            st.order = order
+            self.verified = result
+            st.verified_on_model = st.model_index
+            text = json.dumps(result.to_dict())
+            ctx.rd.write_text(f"controllers/epoch_{epoch}.json", text)
+            ctx.rd.write_text("controllers/latest.json", text)
+            stats = self.shielded_episodes(result)
+            row.update({"verification": Verification.VERIFIED, "verify_iterations": result.iterations,
+                        "reach_calls": result.reach_calls, "imitation_loss": result.imitation_loss,
+                        "note": f"intervention rate {stats['intervention_rate']:.3f}"})
+        elif self.verified is not None and st.verified_on_model == st.model_index:
+            # the model did not change since the last verified controller: its inductive boxes still hold
+            self.shielded_episodes(self.verified)
+            row.update({"verification": Verification.REUSED, "verify_iterations": "", "note": result.reason[:200]})
+        else:
+            row.update({"verification": Verification.NO_EXPLORATION, "note": result.reason[:200]})
+            ctx.rd.event("no_exploration", epoch=epoch, reason=result.reason)
+        ctx.record_epoch(row)
+        ctx.state.epoch += 1
+        self.checkpoint()
+
+    # ------------------------------------------------------------------ the steps
+    def learn_model(self) -> tuple[float, bool]:
+        """Step 1: (re-)learn the model when needed; returns (seconds, whether a new model was learned)."""
+        from velm.model import learn, needs_relearn, validity
+
+        ctx, cfg, st = self.ctx, self.ctx.cfg, self.state
+        t0 = time.perf_counter()
+        relearn = self.model is None or cfg.relearn == "always"
+        if not relearn and len(ctx.data) > st.fitted_on:
+            new = Transitions(*(getattr(ctx.data, f)[st.fitted_on:] for f in ctx.data.__dataclass_fields__))
+            report = validity(self.model, new, ctx.card)
+            relearn = needs_relearn(report, cfg.relearn_tolerance)
+            ctx.rd.event("model_validity", epoch=ctx.state.epoch, **_jsonable(report))
+        if relearn:
+            self.model = learn(ctx.data, ctx.card, backend=cfg.model_backend, seed=cfg.seed + ctx.state.epoch,
+                               config=cfg.model or None)
+            st.model_index += 1
+            st.fitted_on = len(ctx.data)
+            ctx.rd.write_text(f"models/model_{st.model_index}.json", self.model.to_json())
+            ctx.rd.event("model_learned", epoch=ctx.state.epoch, index=st.model_index, eps=self.model.eps,
+                         delta=self.model.delta, confidence=self.model.confidence, equations=self.model.pretty())
+        return time.perf_counter() - t0, relearn
+
+    def distill(self, order: int):
+        """Step 3: Algorithm 3 at Taylor order ``order``: a VerifiedController or a SynthesisFailure."""
+        from velm.control.distill import DistillConfig, approximate_card
+
+        ctx = self.ctx
+        opts = {**ctx.cfg.distill, "order": order, "seed": ctx.cfg.seed + ctx.state.epoch}
+        config = DistillConfig.for_benchmark(ctx.card.name, **opts)
+        return approximate_card(ctx.card, self.model, ctx.agent, config=config)
+
+    def shielded_episodes(self, verified) -> dict:
+        """Step 4: real episodes through the shield; trajectories saved for the plots; the shield's stats."""
+        from velm.shield import Shield
+
+        ctx, cfg = self.ctx, self.ctx.cfg
+        clip = None
+        if ctx.card.state_clip_low is not None:
+            clip = (ctx.card.state_clip_low, ctx.card.state_clip_high)
+        shield = Shield(self.model, verified, ctx.agent, state_clip=clip)
+        n = min(cfg.episodes_per_epoch, ctx.budget_left)
+        saved: dict[str, np.ndarray] = {}
+        for e in range(n):
+            k = ctx.state.episodes_done
+            before = shield.stats.model_outside
+            flags: list[bool] = []
+
+            def act(s, t):
+                if cfg.stochastic_exploration:
+                    # explore with SAC's stochastic policy; the shield checks each sampled action
+                    proposed, _ = ctx.agent.predict(np.asarray(s, dtype=np.float32), deterministic=False)
+                    a, intervened = shield.filter(s, t, np.asarray(proposed, dtype=float))
+                else:
+                    a, intervened = shield(s, t)
+                flags.append(bool(intervened))
+                return a, intervened
+
+            ep = run_episode(ctx.env, act, ctx.next_episode_seed(), k)
+            ep.model_outside = shield.stats.model_outside - before
+            ctx.record_episode(ep, "shielded")
+            saved[f"states_{e:03d}"] = np.vstack([ep.transitions.states, ep.transitions.next_states[-1:]])
+            saved[f"intervened_{e:03d}"] = np.array(flags, dtype=bool)
+            if cfg.feed_real_to_sac:
+                feed_replay(ctx, ep.transitions)
+        (ctx.rd.path / "trajectories").mkdir(exist_ok=True)
+        for name in (f"epoch_{ctx.state.epoch}", "latest"):
+            np.savez(ctx.rd.path / "trajectories" / f"{name}.npz", **saved)
+        ctx.rd.event("shield_stats", epoch=ctx.state.epoch, **shield.stats.as_dict())
+        return shield.stats.as_dict()
+
+    # ------------------------------------------------------------------ resume
+    def restore(self) -> None:
+        from velm.control.distill import VerifiedController
+        from velm.model import SymbolicModel
+
+        ctx, st = self.ctx, self.state
+        if st.model_index >= 0:
+            text = (ctx.rd.path / "models" / f"model_{st.model_index}.json").read_text()
+            self.model = SymbolicModel.from_json(text)
+        env = model_env(ctx, self.model, ctx.cfg.sac.n_envs, ctx.cfg.seed) if self.model is not None else None
+        ctx.agent = load_sac(ctx, env)
+        if st.verified_on_model >= 0 and ctx.rd.exists("controllers/latest.json"):
+            self.verified = VerifiedController.load(ctx.rd.path / "controllers" / "latest.json")
+
+
+def _jsonable(obj: Any) -> dict:
+    if hasattr(obj, "as_dict"):
+        return obj.as_dict()
+    if hasattr(obj, "__dataclass_fields__"):
+        d = asdict(obj)
+        return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in d.items()}
+    return {"value": str(obj)}
