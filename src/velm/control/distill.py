@@ -205,6 +205,28 @@ class SynthesisFailure:
 
 # ---------------------------------------------------------------------------------------------- pieces
 
+@dataclass
+class Candidate:
+    """A controller of the search that passed the inductive-box check (the search keeps the one with the
+    lowest imitation loss)."""
+
+    K: np.ndarray                   # (H, m, n) gains acting on s
+    b: np.ndarray                   # (H, m)
+    imitation: float                # L_S
+    boxes: np.ndarray               # (H+1, n, 2) inductive boxes, in the coordinates ``coords``
+    step_loss: np.ndarray           # (H+1,) sound formula loss of each box
+    coords: Coordinates
+    flow: np.ndarray | None         # (H+1, n, 2) flowpipe boxes (None: the flowpipe was not computed)
+    flow_loss: float | None         # the flowpipe's loss (None: not computed)
+
+    @classmethod
+    def of(cls, K: np.ndarray, b: np.ndarray, i: int, imitation: float, sets: InductiveSets, coords: Coordinates,
+           flow: np.ndarray | None, flow_loss: float | None) -> "Candidate":
+        """Candidate ``i`` of the batch K (P, H, m, n), b (P, H, m); its boxes are the first of ``sets``."""
+        return cls(K[i].copy(), b[i].copy(), imitation, sets.boxes[0].copy(), sets.step_loss[0].copy(), coords,
+                   flow, flow_loss)
+
+
 def ridge_init(states: np.ndarray, actions: np.ndarray, ridge: float) -> tuple[np.ndarray, np.ndarray]:
     """Per-step ridge regression a = K_t s + b_t: states (H(+1), R, n), actions (H, R, m) -> K (H,m,n), b (H,m).
 
@@ -353,7 +375,7 @@ class _Problem:
                 break
         return best
 
-    def anchored_start(self, theta_ls: np.ndarray, t_start: float) -> tuple[np.ndarray, dict | None, dict]:
+    def anchored_start(self, theta_ls: np.ndarray, t_start: float) -> tuple[np.ndarray, Candidate | None, dict]:
         """Safe anchors and blends (docs/shield.md): returns the start theta, a verified candidate (or None)
         and statistics. All blends are evaluated in ONE flowpipe call and one batched imitation rollout; then
         the first ``anchor_checks`` candidates of two rankings taken in turn (flowpipe-safe ones by imitation
@@ -372,9 +394,8 @@ class _Problem:
             if float(sets.loss[0]) == 0.0:
                 self.coords = coords
                 LS = self.imitation(K, b)
-                return theta_ls, {"K": K[0].copy(), "b": b[0].copy(), "imitation": float(LS[0]),
-                                  "boxes": sets.boxes[0].copy(), "step_loss": sets.step_loss[0].copy(),
-                                  "flow": np.asarray(res.boxes)[0], "coords": coords, "flow_loss": 0.0}, stats
+                return theta_ls, Candidate.of(K, b, 0, float(LS[0]), sets, coords, np.asarray(res.boxes)[0],
+                                              0.0), stats
         points = [self.init_box.mean(axis=1)]
         if np.all(np.isfinite(self.pi_final)) and bool(np.all(self.spec.holds(self.pi_final[None]))):
             points.append(self.pi_final)
@@ -424,9 +445,7 @@ class _Problem:
             a, w = labels[i]
             stats["start"] = "least squares" if a < 0 else f"blend w={w:g} with LQR {infos[a]}"
             self.coords = coords
-            verified = {"K": K[i].copy(), "b": b[i].copy(), "imitation": float(LS[i]),
-                        "boxes": sets.boxes[0].copy(), "step_loss": sets.step_loss[0].copy(),
-                        "flow": np.asarray(res.boxes)[i], "coords": coords, "flow_loss": float(FL[i])}
+            verified = Candidate.of(K, b, i, float(LS[i]), sets, coords, np.asarray(res.boxes)[i], float(FL[i]))
             log.info("anchored start: %s (imitation %.4g, %d of %d candidates checked)", stats["start"],
                      LS[i], stats["checked"], len(cands))
             return cands[i].copy(), verified, stats
@@ -488,7 +507,7 @@ def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any,
 
     K0, b0 = prob.ls_init()
     theta = _pack(K0, b0)
-    best: dict | None = None          # best verified candidate (lowest L_S)
+    best: Candidate | None = None     # best verified candidate (lowest L_S)
     stale = 0                          # iterations since the best verified L_S last improved
     start_stats: dict = {}
     if cfg.anchors:
@@ -497,7 +516,7 @@ def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any,
             stale = -1                 # the search still takes at least one step from a verified start
     lam = cfg.lambda0
     mode = "inductive" if cfg.search_sets == "inductive" else "flowpipe"
-    if best is not None and best["flow_loss"] > 0.0 and cfg.search_sets == "auto":
+    if best is not None and best.flow_loss is not None and best.flow_loss > 0.0 and cfg.search_sets == "auto":
         mode = "inductive"             # verified on its boxes but not on the flowpipe: search on the boxes
     history: list[dict] = []
     last_safety = np.inf
@@ -511,7 +530,7 @@ def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any,
         search_iters = 0
         stop_reason = "least-squares start verified"
         last_safety = 0.0
-        history.append({"iter": 0, "imitation": best["imitation"], "safety": 0.0, "lambda": lam, "mode": mode,
+        history.append({"iter": 0, "imitation": best.imitation, "safety": 0.0, "lambda": lam, "mode": mode,
                         "seconds": time.perf_counter() - t_start})
 
     for it in range(search_iters):
@@ -527,7 +546,7 @@ def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any,
             LD = np.asarray(res.loss, dtype=float).copy()
             flow_boxes = np.asarray(res.boxes)[0]
             # a flowpipe-safe centre is checked on its inductive boxes, unless it cannot beat the best one
-            if LD[0] == 0.0 and (best is None or LS[0] < best["imitation"]):
+            if LD[0] == 0.0 and (best is None or LS[0] < best.imitation):
                 sets = prob.sweep(K[:1], b[:1])
                 centre_loss = float(sets.loss[0])
                 if centre_loss > 0.0:
@@ -550,11 +569,10 @@ def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any,
 
         improved = False
         if LD[0] == 0.0 and centre_sets is not None and centre_sets.loss[0] == 0.0:
-            if best is None or LS[0] < best["imitation"]:
-                improved = best is None or best["imitation"] - LS[0] > cfg.rtol * best["imitation"] + cfg.atol
-                best = {"K": K[0].copy(), "b": b[0].copy(), "imitation": float(LS[0]),
-                        "boxes": centre_sets.boxes[0].copy(), "step_loss": centre_sets.step_loss[0].copy(),
-                        "flow": flow_boxes, "coords": prob.coords}
+            if best is None or LS[0] < best.imitation:
+                improved = best is None or best.imitation - LS[0] > cfg.rtol * best.imitation + cfg.atol
+                best = Candidate.of(K, b, 0, float(LS[0]), centre_sets, prob.coords, flow_boxes,
+                                    0.0 if flow_boxes is not None else None)
         if best is not None:
             stale = 0 if improved else stale + 1
             if stale >= cfg.patience:
@@ -586,10 +604,10 @@ def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any,
         return SynthesisFailure(reason, TimeVaryingLinear(K, b, low, high), last_safety, history, seconds,
                                 prob.reach_calls, iterations, start_stats)
 
-    ctrl = TimeVaryingLinear(best["K"], best["b"], low, high)
-    coords = best["coords"]
-    ctrl_z = TimeVaryingLinear(coords.gains(best["K"]), best["b"], low, high)
-    boxes = best["boxes"]
+    ctrl = TimeVaryingLinear(best.K, best.b, low, high)
+    coords = best.coords
+    ctrl_z = TimeVaryingLinear(coords.gains(best.K), best.b, low, high)
+    boxes = best.boxes
     ok, bad = check_inductive(model, ctrl_z, boxes, prob.reach_kw, coords)
     prob.reach_calls += 1
     bl = box_losses(spec, coords.to_s(boxes))
@@ -600,9 +618,9 @@ def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any,
         return SynthesisFailure(reason, ctrl, float(np.max(bl[1:])), history, seconds, prob.reach_calls, iterations,
                                 start_stats)
     log.info("verified after %d iteration(s), %.2f s, %d reach calls, L_S=%.4g", iterations, seconds,
-             prob.reach_calls, best["imitation"])
-    return VerifiedController(ctrl, boxes, bl, best["imitation"], history, seconds, prob.reach_calls, iterations,
-                              best["flow"], coords, ctrl_z, start_stats)
+             prob.reach_calls, best.imitation)
+    return VerifiedController(ctrl, boxes, bl, best.imitation, history, seconds, prob.reach_calls, iterations,
+                              best.flow, coords, ctrl_z, start_stats)
 
 
 def approximate_card(card, model, policy: Any, *, config: DistillConfig | None = None,
