@@ -40,13 +40,29 @@ def test_config_validation_and_presets():
         DistillConfig(top_b=5, directions=3)
     with pytest.raises(ConfigError):
         DistillConfig(search_sets="boxes")
-    with pytest.raises(ConfigError, match="unknown distillation option"):
+    with pytest.raises(ConfigError, match="unknown key 'distill.learning_rate'; distill keys: alpha, "):
         DistillConfig.for_benchmark("pendulum", learning_rate=1)
+    with pytest.raises(ConfigError, match="distill.max_iters: expected an integer"):
+        DistillConfig.for_benchmark("pendulum", max_iters="many")
     c = DistillConfig.for_benchmark("cartpole", max_iters=3)
     assert c.directions == 10 and c.rollouts == 500 and c.max_iters == 3
     d = DistillConfig()
-    assert (d.directions, d.top_b, d.alpha, d.nu, d.lambda0, d.lambda_lr, d.rollouts, d.order) == \
-        (3, 2, 1e-3, 1e-3, 0.5, 0.05, 100, 4)
+    assert (d.directions, d.top_b, d.alpha, d.nu, d.lambda0, d.lambda_lr, d.rollouts) == \
+        (3, 2, 1e-3, 1e-3, 0.5, 0.05, 100)
+
+
+def test_reach_settings_come_from_reach_options():
+    from velm.reach.options import ReachOptions
+
+    d = DistillConfig()
+    assert d.reach == ReachOptions()   # order, cutoff, remainder queue: the engine's defaults, written once
+    kw = d.reach_kwargs(state_clip=None)
+    assert {k: kw[k] for k in ReachOptions.names()} == {k: getattr(ReachOptions(), k) for k in ReachOptions.names()}
+    assert DistillConfig.for_benchmark("pendulum", **{"reach.order": 5}).reach.order == 5
+    with pytest.raises(ConfigError, match="distill.reach: reach option order must be in"):
+        DistillConfig.for_benchmark("pendulum", **{"reach.order": 0})
+    with pytest.raises(ConfigError, match="reach must be"):
+        DistillConfig(reach={"order": 4})
 
 
 def test_policy_adapters():

@@ -155,12 +155,76 @@ def test_config_overrides_and_errors():
     assert TrainConfig.from_dict(cfg.to_dict()) == cfg
     with pytest.raises(ConfigError, match="unknown key"):
         apply_overrides(cfg, {"sac.learnin_rate": "1"})
-    with pytest.raises(ConfigError, match="expected a float"):
+    with pytest.raises(ConfigError, match="sac.learning_rate: expected a number"):
         apply_overrides(cfg, {"sac.learning_rate": "fast"})
     with pytest.raises(ConfigError, match="unknown preset"):
         preset("pendulum", "huge")
-    with pytest.raises(ConfigError, match="unknown method"):
+    with pytest.raises(ConfigError, match="use the benchmark argument, --preset, --method and --seed"):
         apply_overrides(cfg, {"method": "ppo"})
+    with pytest.raises(ConfigError, match="unknown method 'ppo'; methods: velm, sac"):
+        TrainConfig(method="ppo")
+
+
+def test_every_section_is_typed_and_checked_when_parsed():
+    from velm.control import DistillConfig
+    from velm.model.config import LearnConfig
+    from velm.reach.options import ReachOptions
+    from velm.train.config import CardOverrides
+
+    cfg = preset("pendulum")
+    assert isinstance(cfg.distill, DistillConfig) and isinstance(cfg.model, LearnConfig)
+    assert isinstance(cfg.card, CardOverrides) and cfg.distill.reach == ReachOptions()
+    assert cfg.distill.max_iters == 10                       # the quick preset's distillation budget
+    assert preset("cartpole").distill.directions == 10        # and the artifact's per-benchmark settings
+    new = apply_overrides(cfg, {"distill.reach.order": "5", "max_order": 6, "model.sparse.degree": "3",
+                                "model.beta": 0.1, "card.horizon": "40", "card.initial.theta": "-0.1,0.1",
+                                "distill.anchor_r": "0.1,1", "distill.directions": 6, "distill.top_b": 5})
+    assert new.distill.reach.order == 5 and new.model.sparse.degree == 3 and new.model.beta == 0.1
+    assert new.card.horizon == 40 and new.card.initial == {"theta": (-0.1, 0.1)}
+    assert new.distill.anchor_r == (0.1, 1.0) and (new.distill.directions, new.distill.top_b) == (6, 5)
+    assert TrainConfig.from_dict(json.loads(json.dumps(new.to_dict()))) == new   # config.json reads back
+    cases = {
+        "distill.max_itres": ("5", "unknown key 'distill.max_itres'; distill keys: .*max_iters.*reach.<key>"),
+        "distill.reach.ordr": ("5", "unknown key 'distill.reach.ordr'; distill.reach keys: cutoff, divergence"),
+        "model.sparse.degre": ("2", "unknown key 'model.sparse.degre'; model.sparse keys: degree"),
+        "card.horizn": ("2", "unknown key 'card.horizn'; card keys: constants.<key>, dt, horizon"),
+        "orderr": ("4", "unknown key 'orderr'; keys: .*real_episodes"),
+        "distill.max_iters": ("ten", "distill.max_iters: expected an integer, got 'ten'"),
+        "distill.model_noise": ("perhaps", "distill.model_noise: expected true/false"),
+        "distill.reach.order": ("0", "distill.reach: reach option order must be in"),
+        "model.beta": ("2", "model: beta must be in"),
+        "card.initial.theta": ("1", "card.initial.theta: expected 2 comma-separated numbers"),
+        "distill.seed": ("3", "distill.seed is set per epoch"),
+        "torch_threads": ("0", "torch_threads must be at least 1"),
+        "sac": ("1", "sac is a section: set sac.<key>"),
+        "real_episodes.x": ("1", "real_episodes is not a section"),
+    }
+    for key, (value, message) in cases.items():
+        with pytest.raises(ConfigError, match=message):
+            apply_overrides(cfg, {key: value})
+    with pytest.raises(ConfigError, match="distill.max_iters: expected an integer, got 2.5"):
+        apply_overrides(cfg, {"distill.max_iters": 2.5})       # Python values are checked too
+    with pytest.raises(ConfigError, match="unknown key 'order'"):
+        TrainConfig.from_dict({**cfg.to_dict(), "order": 4})    # saved configs are read with the same checks
+
+
+def test_a_misspelt_key_fails_before_anything_runs(tmp_path, monkeypatch):
+    from typer.testing import CliRunner
+
+    import velm.train.context as context
+    from velm.cli import app
+
+    def no_run(*args, **kwargs):
+        raise AssertionError("a run started")
+
+    monkeypatch.setattr(context, "make", no_run)
+    with pytest.raises(ConfigError, match="max_iters"):
+        train("pendulum", out=tmp_path, **{"distill.max_itres": 5})
+    res = CliRunner().invoke(app, ["train", "pendulum", "--out", str(tmp_path), "--set", "distill.max_itres=5"])
+    assert res.exit_code == 2 and "unknown key 'distill.max_itres'" in res.output and "max_iters" in res.output
+    res = CliRunner().invoke(app, ["train", "pendulum", "--out", str(tmp_path), "--set", "seed=3"])
+    assert res.exit_code == 2 and "--seed" in res.output
+    assert not any(tmp_path.iterdir())                        # no run directory was created
 
 
 def test_diverging_sac_baseline_stops_with_a_reason_and_keeps_its_episodes(tmp_path, monkeypatch):

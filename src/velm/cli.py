@@ -137,7 +137,7 @@ def train(
 
         try:
             result = run_train(benchmark, preset, seed, method=method, out=out, resume=resume, progress=on_event,
-                               **overrides)
+                               overrides=overrides)
         except VelmError as exc:
             _fail(exc)
     s = result.summary

@@ -26,7 +26,7 @@ from __future__ import annotations
 import json
 import logging
 import time
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -34,10 +34,12 @@ import numpy as np
 
 from velm.control.anchors import blend, box_proxy, lqr_anchors
 from velm.control.coords import Coordinates, closed_loop_matrix, identity_coordinates, modal_coordinates
-from velm.control.inductive import InductiveSets, box_losses, check_inductive, inductive_sweep, reach_options
+from velm import configtree
+from velm.control.inductive import InductiveSets, box_losses, check_inductive, inductive_sweep
 from velm.control.linear import TimeVaryingLinear
 from velm.control.policy import as_batch_policy, rollout
 from velm.errors import ConfigError
+from velm.reach.options import ReachOptions
 
 __all__ = ["DistillConfig", "VerifiedController", "SynthesisFailure", "approximate", "approximate_card",
            "ridge_init"]
@@ -59,9 +61,7 @@ class DistillConfig:
     ridge: float = 1e-6            # ridge weight of the least-squares initialisation
     ls_jitter: float = 0.5         # LS data: rollout states jittered by this fraction of the state spread
     ls_copies: int = 4             # jittered copies of each rollout state (0: plain rollout states)
-    order: int = 4                 # Taylor-model order
-    cutoff: float = 1e-10
-    remainder_queue: int = 100
+    reach: ReachOptions = field(default_factory=ReachOptions)   # Taylor-model order, cutoff, queue, ...
     max_iters: int = 100           # cap on random-search iterations
     max_seconds: float = 120.0     # cap on wall time
     patience: int = 1              # stop after this many iterations without improving the best verified L_S
@@ -75,9 +75,9 @@ class DistillConfig:
     # safe anchors (velm addition, see docs/shield.md): LQR controllers of the learned model and blends with
     # theta_LS as alternative starting points of the search
     anchors: bool = True
-    anchor_r: tuple = (0.01, 0.1, 0.316, 1.0, 10.0)   # R = r I
-    anchor_damping: tuple = (1.0, 10.0)               # Q weight of the actuated states (velocities)
-    blend_ws: tuple = (0.25, 0.5, 0.75, 1.0)          # theta_w = (1 - w) theta_LS + w theta_anchor
+    anchor_r: tuple[float, ...] = (0.01, 0.1, 0.316, 1.0, 10.0)   # R = r I
+    anchor_damping: tuple[float, ...] = (1.0, 10.0)   # Q weight of the actuated states (velocities)
+    blend_ws: tuple[float, ...] = (0.25, 0.5, 0.75, 1.0)  # theta_w = (1 - w) theta_LS + w theta_anchor
     anchor_checks: int = 8                            # candidates checked on inductive boxes (early exit)
     refine_verified_ls: bool = False                  # run the search even when theta_LS itself verifies
 
@@ -98,20 +98,18 @@ class DistillConfig:
             raise ConfigError(f"coordinates must be 'modal' or 'identity', got {self.coordinates!r}")
         if self.search_sets not in ("flowpipe", "inductive", "auto"):
             raise ConfigError(f"search_sets must be 'flowpipe', 'inductive' or 'auto', got {self.search_sets!r}")
+        if not isinstance(self.reach, ReachOptions):
+            raise ConfigError(f"reach must be a velm.reach.options.ReachOptions, got {type(self.reach).__name__}")
 
     @classmethod
     def for_benchmark(cls, name: str, **overrides: Any) -> "DistillConfig":
-        """The artifact's per-benchmark settings (cartpole family: more directions), then ``overrides``."""
-        preset = dict(_PRESETS.get(name, {}))
-        known = {f.name for f in fields(cls)}
-        bad = set(overrides) - known
-        if bad:
-            raise ConfigError(f"unknown distillation option(s) {sorted(bad)}; known: {sorted(known)}")
-        preset.update(overrides)
-        return cls(**preset)
+        """The artifact's per-benchmark settings (cartpole family: more directions), then ``overrides``
+        (field names; dotted names such as ``reach.order`` through ``**{"reach.order": 5}``)."""
+        return configtree.override(cls(**_PRESETS.get(name, {})), overrides, "distill")
 
     def reach_kwargs(self, state_clip: Any = None) -> dict:
-        return reach_options(self.order, self.cutoff, self.remainder_queue, state_clip)
+        """The keyword arguments of every ``velm.reach`` call of the distillation."""
+        return {**asdict(self.reach), "state_clip": state_clip}
 
 
 _PRESETS: dict[str, dict] = {

@@ -8,10 +8,9 @@ from typing import Any, Mapping
 
 import yaml
 
-from velm.benchmarks import resolve_card
 from velm.errors import ConfigError, VelmError
 from velm.train.methods import names as method_names
-from velm.train.config import PRESETS, apply_overrides, preset
+from velm.train.config import PRESETS, apply_overrides, preset, resolve_run_card
 
 __all__ = ["Grid", "Cell", "load_grid", "grid_from_dict"]
 
@@ -118,9 +117,9 @@ def grid_from_dict(raw: Mapping[str, Any]) -> Grid:
     ids = set()
     for cell in grid.cells():
         try:
-            resolve_card(cell.benchmark)
-            apply_overrides(preset(cell.benchmark, cell.preset, method=cell.method, seed=cell.seed),
-                            {k: (str(v) if not isinstance(v, str) else v) for k, v in cell.overrides.items()})
+            cfg = apply_overrides(preset(cell.benchmark, cell.preset, method=cell.method, seed=cell.seed),
+                                  cell.overrides)
+            resolve_run_card(cfg)   # the card overrides are checked against the card itself
         except VelmError as exc:
             raise ConfigError(f"grid cell {cell.id}: {exc}") from exc
         if cell.id in ids:

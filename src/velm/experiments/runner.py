@@ -71,7 +71,7 @@ def _run_cell(cell_dict: dict, cell_dir: str) -> dict:
         shutil.rmtree(d)  # killed before its config was written: nothing of value inside
     try:
         train(cell_dict["benchmark"], cell_dict["preset"], cell_dict["seed"], method=cell_dict["method"],
-              run_dir=d, **{**cell_dict["overrides"], "torch_threads": 1})
+              run_dir=d, overrides={**cell_dict["overrides"], "torch_threads": 1})
         return {"ok": True, "seconds": time.perf_counter() - t0, "error": ""}
     except Exception as exc:  # a failed cell is reported, never allowed to take the grid down
         return {"ok": False, "seconds": time.perf_counter() - t0,

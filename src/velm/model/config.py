@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Mapping
 
+from velm import configtree
 from velm.errors import ConfigError
 
 __all__ = ["SparseConfig", "OperonConfig", "LearnConfig"]
@@ -128,26 +129,8 @@ class LearnConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "LearnConfig":
-        d = dict(d)
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ConfigError(f"unknown model-learning setting(s) {unknown}; known: {sorted(known)}")
-        sub = {}
-        for key, klass in (("sparse", SparseConfig), ("operon", OperonConfig)):
-            if key in d:
-                value = d.pop(key)
-                if isinstance(value, klass):
-                    sub[key] = value
-                    continue
-                names = {f.name for f in fields(klass)}
-                bad = sorted(set(value) - names)
-                if bad:
-                    raise ConfigError(f"unknown {key} setting(s) {bad}; known: {sorted(names)}")
-                if "thresholds" in value:
-                    value = {**value, "thresholds": tuple(value["thresholds"])}
-                sub[key] = klass(**value)
-        return cls(**d, **sub)
+        """The settings from plain data (``to_dict``'s form); unknown keys and wrong types are ConfigErrors."""
+        return configtree.build(cls, d)
 
     def with_(self, **changes: Any) -> "LearnConfig":
         return replace(self, **changes)

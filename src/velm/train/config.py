@@ -1,14 +1,19 @@
-"""Typed training configuration with per-benchmark presets and ``key=value`` overrides."""
+"""Typed training configuration: one tree of frozen dataclasses (the run's own settings, SAC, distillation,
+model learning, card overrides), per-benchmark presets, and ``key=value`` overrides checked when parsed."""
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import dataclass, field
 from typing import Any, Mapping
 
+from velm import configtree
+from velm.control.distill import DistillConfig
 from velm.errors import ConfigError
+from velm.model.config import LearnConfig
+from velm.reach.options import MAX_ORDER
 from velm.train import methods
 
-__all__ = ["SACConfig", "TrainConfig", "preset", "apply_overrides", "PRESETS"]
+__all__ = ["SACConfig", "CardOverrides", "TrainConfig", "preset", "apply_overrides", "resolve_run_card", "PRESETS"]
 
 
 @dataclass(frozen=True)
@@ -34,19 +39,49 @@ class SACConfig:
         if not self.net_arch or any(h < 1 for h in self.net_arch):
             raise ConfigError(f"sac.net_arch must be positive layer sizes, got {self.net_arch}")
         for k in ("learning_rate", "batch_size", "buffer_size", "n_envs", "steps_per_epoch", "eval_every",
-                  "eval_episodes"):
+                  "eval_episodes", "train_freq", "gradient_steps"):
             if not getattr(self, k) > 0:
                 raise ConfigError(f"sac.{k} must be positive, got {getattr(self, k)}")
+        if not 0.0 < self.gamma <= 1.0:
+            raise ConfigError(f"sac.gamma must be in (0, 1], got {self.gamma}")
+        if self.learning_starts < 0:
+            raise ConfigError(f"sac.learning_starts must be >= 0, got {self.learning_starts}")
         if self.patience < 1:
             raise ConfigError("sac.patience must be at least 1")
 
 
 @dataclass(frozen=True)
+class CardOverrides:
+    """Fields of the benchmark card a run replaces (None or empty: the card's own). The card checks the
+    values when the run resolves it, before any episode."""
+
+    horizon: int | None = None
+    dt: float | None = None
+    safe: str | None = None                                        #: the safety formula
+    reward: str | None = None
+    initial: Mapping[str, tuple[float, float]] = field(default_factory=dict)   #: per state: [low, high]
+    constants: Mapping[str, float] = field(default_factory=dict)
+
+    def apply(self, card: Any) -> Any:
+        """``card`` with these fields replaced (``initial`` and ``constants`` are merged per name)."""
+        changes: dict[str, Any] = {k: v for k, v in (("horizon", self.horizon), ("dt", self.dt),
+                                                      ("safe", self.safe), ("reward", self.reward)) if v is not None}
+        if self.initial:
+            changes["initial"] = {k: list(v) for k, v in self.initial.items()}
+        if self.constants:
+            changes["constants"] = {**card.constants, **self.constants}
+        return card.with_overrides(**changes) if changes else card
+
+
+@dataclass(frozen=True)
 class TrainConfig:
-    """Everything a run of Algorithm 1 (``method='velm'``) or of the SAC baseline (``method='sac'``) needs."""
+    """Everything a run of a training method (:mod:`velm.train.methods`) needs.
+
+    ``distill.seed`` and ``distill.reach.order`` are the starting values of each epoch's distillation: the
+    training loop sets the seed from the run's seed and the epoch, and raises the order on a retry."""
 
     benchmark: str = "pendulum"
-    method: str = "velm"                 #: "velm" (shielded, Algorithm 1) or "sac" (unshielded, real env)
+    method: str = "velm"                 #: a name of velm.train.methods.names()
     preset: str = "quick"
     seed: int = 0
     random_episodes: int = 4             #: epoch 0: real episodes with uniform random actions (counted)
@@ -59,15 +94,18 @@ class TrainConfig:
     feed_real_to_sac: bool = False       #: also add real transitions to SAC's replay buffer
     stochastic_exploration: bool = False  #: shielded episodes propose samples of SAC's stochastic policy
     verify_retries: int = 2              #: per epoch: after a failed verification, train more and retry
-    order: int = 4                       #: Taylor-model order (raised by one on a retry, up to max_order)
-    max_order: int = 5
+    max_order: int = 5                   #: a failed verification raises the Taylor order by one, up to this
     sac: SACConfig = field(default_factory=SACConfig)
-    distill: dict = field(default_factory=dict)   #: overrides of velm.control.DistillConfig
-    model: dict = field(default_factory=dict)     #: overrides of velm.model.LearnConfig
-    card: dict = field(default_factory=dict)      #: overrides of the benchmark card (e.g. horizon)
+    distill: DistillConfig = field(default_factory=DistillConfig)
+    model: LearnConfig = field(default_factory=LearnConfig)
+    card: CardOverrides = field(default_factory=CardOverrides)
     torch_threads: int = 1
 
     def __post_init__(self) -> None:
+        if self.seed < 0:
+            raise ConfigError(f"seed must be >= 0, got {self.seed}")
+        if self.torch_threads < 1:
+            raise ConfigError(f"torch_threads must be at least 1, got {self.torch_threads}")
         if self.method not in methods.names():
             raise ConfigError(f"unknown method {self.method!r}; methods: {', '.join(methods.names())}")
         if self.model_backend not in ("sparse", "operon"):
@@ -82,25 +120,25 @@ class TrainConfig:
             )
         if self.episodes_per_epoch < 1 or self.max_epochs < 1 or self.verify_retries < 0:
             raise ConfigError("episodes_per_epoch and max_epochs must be positive, verify_retries >= 0")
-        if not 1 <= self.order <= self.max_order:
-            raise ConfigError(f"need 1 <= order <= max_order, got order={self.order}, max_order={self.max_order}")
+        order = self.distill.reach.order
+        if not order <= self.max_order <= MAX_ORDER:
+            raise ConfigError(f"need distill.reach.order <= max_order <= {MAX_ORDER}, got distill.reach.order="
+                              f"{order}, max_order={self.max_order}")
+        if self.distill.seed != DistillConfig.seed:
+            raise ConfigError("distill.seed is set per epoch from the run's seed: set seed instead")
 
     def to_dict(self) -> dict:
-        d = asdict(self)
-        d["sac"]["net_arch"] = list(self.sac.net_arch)
-        return d
+        """Plain data (what config.json holds), readable back by :meth:`from_dict`."""
+        return configtree.to_data(self)
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "TrainConfig":
-        d = dict(d)
-        sac = dict(d.pop("sac", {}) or {})
-        if "net_arch" in sac:
-            sac["net_arch"] = tuple(sac["net_arch"])
-        known = {f.name for f in fields(cls)}
-        bad = set(d) - known
-        if bad:
-            raise ConfigError(f"unknown config key(s) {sorted(bad)}")
-        return cls(**d, sac=SACConfig(**sac))
+        return configtree.build(cls, d)
+
+    @classmethod
+    def keys(cls) -> list[str]:
+        """The keys ``--set`` accepts at the top level (sections as ``name.<key>``)."""
+        return [k for k in configtree.keys(cls) if k not in _NOT_SETTABLE]
 
 
 # per-benchmark settings of the artifact (shared/benchmarks.md), used by the paper preset
@@ -109,86 +147,50 @@ _PAPER_LR = {"cartpole": 1e-4, "cartpole_move": 1e-4, "cartpole_swing": 1e-4, "l
 PRESETS = ("quick", "paper")
 
 
+def _card_name(benchmark: str) -> str:
+    """The name of the benchmark's card (built-in name or card file): per-benchmark settings are keyed by it."""
+    from velm.benchmarks import resolve_card
+
+    return resolve_card(benchmark).name
+
+
 def preset(benchmark: str, name: str = "quick", *, method: str = "velm", seed: int = 0) -> TrainConfig:
     """The configuration of a preset: ``quick`` (small networks and budgets, minutes here) or ``paper`` (the
     artifact's hyper-parameters)."""
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset {name!r}; presets: {', '.join(PRESETS)}")
+    card = _card_name(benchmark)
     if name == "quick":
         sac = SACConfig(net_arch=(64, 64), batch_size=128, buffer_size=100_000, steps_per_epoch=20_000,
                         eval_every=4_000, eval_episodes=4, patience=2, learning_starts=400,
-                        learning_rate=_PAPER_LR.get(benchmark, 3e-4) if benchmark != "lalo" else 3e-4)
+                        learning_rate=_PAPER_LR.get(card, 3e-4) if card != "lalo" else 3e-4)
+        distill = DistillConfig.for_benchmark(card, max_iters=10, max_seconds=60.0, rollouts=50)
         return TrainConfig(benchmark=benchmark, method=method, preset=name, seed=seed, random_episodes=4,
                            real_episodes=14, episodes_per_epoch=5, verify_retries=1, max_epochs=6, sac=sac,
-                           distill={"max_iters": 10, "max_seconds": 60.0, "rollouts": 50})
-    if name == "paper":
-        sac = SACConfig(learning_rate=_PAPER_LR.get(benchmark, 3e-4))
-        return TrainConfig(benchmark=benchmark, method=method, preset=name, seed=seed, random_episodes=4,
-                           real_episodes=104, episodes_per_epoch=25, max_epochs=40, sac=sac)
-    raise ConfigError(f"unknown preset {name!r}; presets: {', '.join(PRESETS)}")
+                           distill=distill)
+    sac = SACConfig(learning_rate=_PAPER_LR.get(card, 3e-4))
+    return TrainConfig(benchmark=benchmark, method=method, preset=name, seed=seed, random_episodes=4,
+                       real_episodes=104, episodes_per_epoch=25, max_epochs=40, sac=sac,
+                       distill=DistillConfig.for_benchmark(card))
 
 
-def _coerce(text: str, current: Any, key: str) -> Any:
-    if isinstance(current, bool):
-        if text.lower() in ("1", "true", "yes", "on"):
-            return True
-        if text.lower() in ("0", "false", "no", "off"):
-            return False
-        raise ConfigError(f"{key}: expected true/false, got {text!r}")
-    try:
-        if isinstance(current, int):
-            return int(text)
-        if isinstance(current, float):
-            return float(text)
-    except ValueError as exc:
-        raise ConfigError(f"{key}: expected a {type(current).__name__}, got {text!r}") from exc
-    if isinstance(current, tuple):
-        try:
-            return tuple(int(x) for x in text.strip("()[]").split(",") if x.strip())
-        except ValueError as exc:
-            raise ConfigError(f"{key}: expected comma-separated integers, got {text!r}") from exc
-    return text
-
-
-def _number_or_text(text: str) -> Any:
-    for conv in (int, float):
-        try:
-            return conv(text)
-        except ValueError:
-            pass
-    if text.lower() in ("true", "false"):
-        return text.lower() == "true"
-    return text
+#: chosen by the command's own arguments (the benchmark argument, --preset, --method, --seed), never by --set
+_NOT_SETTABLE = ("benchmark", "preset", "method", "seed")
 
 
 def apply_overrides(cfg: TrainConfig, overrides: Mapping[str, Any]) -> TrainConfig:
-    """Apply ``{"sac.learning_rate": "1e-4", "real_episodes": 30, "distill.max_iters": "50"}`` (strings from the
-    CLI are converted to the field's type; unknown keys are errors)."""
-    top: dict[str, Any] = {}
-    sac: dict[str, Any] = {}
-    distill = dict(cfg.distill)
-    model = dict(cfg.model)
-    card = dict(cfg.card)
-    sac_fields = {f.name: getattr(cfg.sac, f.name) for f in fields(SACConfig)}
-    top_fields = {f.name: getattr(cfg, f.name) for f in fields(TrainConfig)}
-    for key, value in overrides.items():
-        head, _, rest = key.partition(".")
-        if head == "sac" and rest:
-            if rest not in sac_fields:
-                raise ConfigError(f"unknown key {key!r}; sac keys: {', '.join(sorted(sac_fields))}")
-            if isinstance(value, str):
-                sac[rest] = _coerce(value, sac_fields[rest], key)
-            else:
-                sac[rest] = tuple(value) if isinstance(value, list) else value
-        elif head in ("distill", "model", "card") and rest:
-            target = {"distill": distill, "model": model, "card": card}[head]
-            target[rest] = _number_or_text(value) if isinstance(value, str) else value
-        elif not rest and head in top_fields and head not in ("sac", "distill", "model", "card"):
-            top[head] = _coerce(value, top_fields[head], key) if isinstance(value, str) else value
-        else:
-            raise ConfigError(
-                f"unknown key {key!r}; top-level keys: {', '.join(sorted(k for k in top_fields if k not in ('sac', 'distill', 'model', 'card')))},"
-                " or sac.<key>, distill.<key>, model.<key>, card.<field>"
-            )
-    try:
-        return replace(cfg, **top, sac=replace(cfg.sac, **sac), distill=distill, model=model, card=card)
-    except TypeError as exc:
-        raise ConfigError(str(exc)) from exc
+    """Apply ``{"sac.learning_rate": "1e-4", "real_episodes": 30, "distill.reach.order": "5"}``: strings (from
+    the CLI) are parsed as the field's type, other values checked against it; an unknown key names the valid
+    keys of its section; every key and value is checked before the configuration is built."""
+    fixed = sorted(k for k in overrides if k in _NOT_SETTABLE)
+    if fixed:
+        raise ConfigError(f"{', '.join(fixed)} cannot be overridden with a key: use the benchmark argument, "
+                          "--preset, --method and --seed (or the matching arguments of velm.train)")
+    return configtree.override(cfg, overrides)
+
+
+def resolve_run_card(cfg: TrainConfig) -> Any:
+    """The run's card: the benchmark's card with ``cfg.card`` applied (and checked)."""
+    from velm.benchmarks import resolve_card
+
+    return cfg.card.apply(resolve_card(cfg.benchmark))

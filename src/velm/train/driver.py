@@ -6,11 +6,12 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Mapping
 
-from velm.benchmarks import card_from_dict, resolve_card
+from velm.benchmarks import card_from_dict
+from velm.errors import ConfigError
 from velm.train import methods
-from velm.train.config import TrainConfig, apply_overrides, preset as make_preset
+from velm.train.config import TrainConfig, apply_overrides, preset as make_preset, resolve_run_card
 from velm.train.context import ProgressFn, RunContext
 from velm.train.rundir import RunDir
 from velm.train.summary import summarize
@@ -31,23 +32,24 @@ class RunResult:
     summary: dict
 
 
-def _card_of(cfg: TrainConfig):
-    card = resolve_card(cfg.benchmark)
-    return card.with_overrides(**cfg.card) if cfg.card else card
-
-
 def train(benchmark: str = "pendulum", preset: str = "quick", seed: int = 0, *, method: str = "velm",
           out: str | Path = "runs", resume: str | Path | None = None, progress: ProgressFn | None = None,
-          plots: bool = True, run_dir: str | Path | None = None, **overrides: Any) -> RunResult:
+          plots: bool = True, run_dir: str | Path | None = None, overrides: Mapping[str, Any] | None = None,
+          **more_overrides: Any) -> RunResult:
     """Run a training method (``method``: see :func:`velm.train.methods.names`) and return its rows and summary.
 
-    ``overrides`` are dotted config keys (``real_episodes=30``, ``**{"sac.steps_per_epoch": 500}``), applied by
-    :func:`velm.train.config.apply_overrides`. With ``resume`` the run in that directory continues from its last
+    ``overrides`` (and keyword arguments) are dotted config keys (``real_episodes=30``,
+    ``overrides={"sac.steps_per_epoch": 500}``), checked and applied by :func:`velm.train.config.apply_overrides`
+    before anything runs. With ``resume`` the run in that directory continues from its last
     checkpoint (its saved config is used). With ``run_dir`` the run is created at exactly that path, or resumed
     there if it already holds a run (this is how an experiment grid names its cells).
     """
+    overrides = {**(overrides or {}), **more_overrides}
     if resume is None and run_dir is not None and (Path(run_dir) / "config.json").is_file():
         resume = run_dir
+    if resume is not None and overrides and run_dir is None:
+        raise ConfigError(f"a resumed run keeps its saved configuration; drop the overrides "
+                          f"{sorted(overrides)} (or start a new run)")
     if resume is not None:
         rd = RunDir.open(resume)
         saved = rd.read_config()
@@ -56,7 +58,7 @@ def train(benchmark: str = "pendulum", preset: str = "quick", seed: int = 0, *, 
     else:
         cfg = make_preset(str(benchmark), preset, method=method, seed=seed)
         cfg = apply_overrides(cfg, overrides)
-        card = _card_of(cfg)
+        card = resolve_run_card(cfg)
         if run_dir is not None:
             rd = RunDir.create_at(run_dir)
         else:

@@ -26,15 +26,19 @@ class EpisodeResult:
     transitions: Transitions
 
 
-def run_episode(env: gym.Env, act: Callable[[np.ndarray, int], tuple[np.ndarray, bool]], seed: int,
-                episode_index: int, on_step: Callable[[np.ndarray, np.ndarray, np.ndarray, int, bool], None] | None = None
+def run_episode(env: gym.Env, act: Callable[[np.ndarray, int], np.ndarray], seed: int, episode_index: int,
+                on_step: Callable[[np.ndarray, np.ndarray, np.ndarray, int, dict], None] | None = None
                 ) -> EpisodeResult:
-    """Run one full episode; ``act(state, t) -> (action, intervened)``; ``on_step(s, a, s_next, t, intervened)``."""
+    """Run one full episode with ``act(state, t) -> action``; ``on_step(s, a, s_next, t, info)`` after each step.
+
+    Shield interventions and model-outside events are counted from ``info["intervened"]`` and
+    ``info["model_outside"]`` (what :class:`velm.shield.wrapper.ShieldedEnv` reports; 0 without a shield).
+    """
     s, _ = env.reset(seed=seed)
     S, A, S2, T, R, U = [], [], [], [], [], []
-    ret, unsafe, interventions, t = 0.0, 0, 0, 0
+    ret, unsafe, interventions, outside, t = 0.0, 0, 0, 0, 0
     while True:
-        a, intervened = act(s, t)
+        a = act(s, t)
         s2, r, terminated, truncated, info = env.step(a)
         a_used = info.get("action", np.asarray(a, dtype=float))
         S.append(s)
@@ -45,15 +49,16 @@ def run_episode(env: gym.Env, act: Callable[[np.ndarray, int], tuple[np.ndarray,
         U.append(bool(info["unsafe"]))
         ret += float(r)
         unsafe += int(info["unsafe"])
-        interventions += int(intervened)
+        interventions += int(info.get("intervened", False))
+        outside += int(info.get("model_outside", False))
         if on_step is not None:
-            on_step(s, a_used, s2, t, intervened)
+            on_step(s, a_used, s2, t, info)
         s, t = s2, t + 1
         if terminated or truncated:
             break
     tr = Transitions(np.array(S), np.array(A), np.array(S2), np.full(len(S), episode_index), np.array(T),
                      np.array(R, dtype=float), np.array(U, dtype=bool))
-    return EpisodeResult(ret, unsafe, t, interventions, 0, tr)
+    return EpisodeResult(ret, unsafe, t, interventions, outside, tr)
 
 
 def random_episodes(ctx, episodes: int, phase: str = "random") -> None:
@@ -63,7 +68,7 @@ def random_episodes(ctx, episodes: int, phase: str = "random") -> None:
     rng = ctx.rng
     while ctx.state.episodes_done < episodes:
         k = ctx.state.episodes_done
-        ep = run_episode(ctx.env, lambda s, t: (rng.uniform(space.low, space.high), False), ctx.next_episode_seed(), k)
+        ep = run_episode(ctx.env, lambda s, t: rng.uniform(space.low, space.high), ctx.next_episode_seed(), k)
         ctx.record_episode(ep, phase)
 
 

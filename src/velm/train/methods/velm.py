@@ -17,12 +17,13 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 import numpy as np
 
 from velm.benchmarks import Transitions
+from velm.reach.options import ReachOptions
 from velm.train.agent import feed_replay, load_sac, model_env, train_on_model
 from velm.train.episodes import random_episodes, run_episode
 from velm.train.methods.base import Method
@@ -38,7 +39,7 @@ class VelmState:
     model_index: int = -1               # models/model_<k>.json of the current model (-1: none yet)
     fitted_on: int = 0                  # transitions the current model was learned from
     verified_on_model: int = -1         # model index of the last verified controller (-1: none)
-    order: int = 4                      # Taylor-model order the next verification starts with
+    order: int = ReachOptions.order     # Taylor-model order the next verification starts with
 
 
 class Velm(Method):
@@ -52,7 +53,7 @@ class Velm(Method):
         self.verified: Any = None       # the controller verified on it (None: none yet, or the model changed)
 
     def initial_state(self) -> VelmState:
-        return VelmState(order=self.ctx.cfg.order)
+        return VelmState(order=self.ctx.cfg.distill.reach.order)
 
     # ------------------------------------------------------------------ the loop
     def run(self) -> None:
@@ -135,7 +136,7 @@ class Velm(Method):
             ctx.rd.event("model_validity", epoch=ctx.state.epoch, **_jsonable(report))
         if relearn:
             self.model = learn(ctx.data, ctx.card, backend=cfg.model_backend, seed=cfg.seed + ctx.state.epoch,
-                               config=cfg.model or None)
+                               config=cfg.model)
             st.model_index += 1
             st.fitted_on = len(ctx.data)
             ctx.rd.write_text(f"models/model_{st.model_index}.json", self.model.to_json())
@@ -145,41 +146,38 @@ class Velm(Method):
 
     def distill(self, order: int):
         """Step 3: Algorithm 3 at Taylor order ``order``: a VerifiedController or a SynthesisFailure."""
-        from velm.control.distill import DistillConfig, approximate_card
+        from velm.control.distill import approximate_card
 
         ctx = self.ctx
-        opts = {**ctx.cfg.distill, "order": order, "seed": ctx.cfg.seed + ctx.state.epoch}
-        config = DistillConfig.for_benchmark(ctx.card.name, **opts)
+        base = ctx.cfg.distill
+        config = replace(base, reach=replace(base.reach, order=order), seed=ctx.cfg.seed + ctx.state.epoch)
         return approximate_card(ctx.card, self.model, ctx.agent, config=config)
 
     def shielded_episodes(self, verified) -> dict:
         """Step 4: real episodes through the shield; trajectories saved for the plots; the shield's stats."""
         from velm.shield import Shield
+        from velm.shield.wrapper import ShieldedEnv
 
         ctx, cfg = self.ctx, self.ctx.cfg
         clip = None
         if ctx.card.state_clip_low is not None:
             clip = (ctx.card.state_clip_low, ctx.card.state_clip_high)
         shield = Shield(self.model, verified, ctx.agent, state_clip=clip)
+        env = ShieldedEnv(ctx.env, shield)
+        if cfg.stochastic_exploration:
+            # explore with SAC's stochastic policy; the shield checks each sampled action
+            def propose(s, t):
+                a, _ = ctx.agent.predict(np.asarray(s, dtype=np.float32), deterministic=False)
+                return np.asarray(a, dtype=float)
+        else:
+            def propose(s, t):
+                return env.proposal()       # SAC's deterministic action
         n = min(cfg.episodes_per_epoch, ctx.budget_left)
         saved: dict[str, np.ndarray] = {}
         for e in range(n):
-            k = ctx.state.episodes_done
-            before = shield.stats.model_outside
             flags: list[bool] = []
-
-            def act(s, t):
-                if cfg.stochastic_exploration:
-                    # explore with SAC's stochastic policy; the shield checks each sampled action
-                    proposed, _ = ctx.agent.predict(np.asarray(s, dtype=np.float32), deterministic=False)
-                    a, intervened = shield.filter(s, t, np.asarray(proposed, dtype=float))
-                else:
-                    a, intervened = shield(s, t)
-                flags.append(bool(intervened))
-                return a, intervened
-
-            ep = run_episode(ctx.env, act, ctx.next_episode_seed(), k)
-            ep.model_outside = shield.stats.model_outside - before
+            ep = run_episode(env, propose, ctx.next_episode_seed(), ctx.state.episodes_done,
+                             on_step=lambda s, a, s2, t, info: flags.append(info["intervened"]))
             ctx.record_episode(ep, "shielded")
             saved[f"states_{e:03d}"] = np.vstack([ep.transitions.states, ep.transitions.next_states[-1:]])
             saved[f"intervened_{e:03d}"] = np.array(flags, dtype=bool)

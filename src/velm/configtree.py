@@ -1,9 +1,9 @@
 """Typed configuration trees: nested frozen dataclasses read from plain data and changed by dotted keys.
 
-``override(cfg, "distill.reach.order", "5")`` walks the dataclass fields named by the key, converts the value
-to the field's annotated type (strings from the command line are parsed; Python values are checked) and
-rebuilds every level with ``dataclasses.replace``, so each level's own validation runs at once. An unknown key
-names the valid keys of its level; a value of the wrong type names the key. :func:`build` makes a tree from
+``override(cfg, {"distill.reach.order": "5"})`` walks the dataclass fields named by each key, converts the
+value to the field's annotated type (strings from the command line are parsed; Python values are checked) and
+rebuilds every changed level with ``dataclasses.replace``, so each level's own validation runs at once. An
+unknown key names the valid keys of its level; a value of the wrong type names the key. :func:`build` makes a tree from
 the plain data of a saved config (``config.json``) with the same checks.
 
 Supported annotations: ``bool``, ``int``, ``float``, ``str``, ``tuple[X, ...]``, ``tuple[X, Y]``,
@@ -23,7 +23,7 @@ from typing import Any
 
 from velm.errors import ConfigError, VelmError
 
-__all__ = ["override", "build", "to_data", "keys"]
+__all__ = ["override", "build", "to_data", "keys", "coerce"]
 
 _TRUE = ("1", "true", "yes", "on")
 _FALSE = ("0", "false", "no", "off")
@@ -73,16 +73,19 @@ def _mapping_value(t: Any) -> Any:
     return None
 
 
+_NAMES = {bool: ("true/false", "true/false values"), int: ("an integer", "integers"), float: ("a number", "numbers"),
+          str: ("a string", "strings")}
+
+
 def _describe(t: Any) -> str:
     t, opt = _optional(t)
     if typing.get_origin(t) is tuple:
         args = typing.get_args(t)
-        inner = _describe(args[0])
-        text = f"comma-separated {inner}s" if len(args) == 2 and args[1] is Ellipsis else \
-            f"{len(args)} comma-separated {inner}s"
+        plural = _NAMES.get(args[0], (None, str(args[0])))[1]
+        text = f"comma-separated {plural}" if len(args) == 2 and args[1] is Ellipsis else \
+            f"{len(args)} comma-separated {plural}"
     else:
-        text = {bool: "true/false", int: "an integer", float: "a number", str: "a string"}.get(
-            t, getattr(t, "__name__", str(t)))
+        text = _NAMES.get(t, (getattr(t, "__name__", str(t)),))[0]
     return text + (" or none" if opt else "")
 
 
@@ -190,29 +193,38 @@ def build(cls: type, data: Mapping[str, Any], where: str = "") -> Any:
     return _construct(cls, values, where)
 
 
-def override(obj: Any, key: str, value: Any, where: str = "") -> Any:
-    """A copy of the dataclass tree ``obj`` with the field at the dotted ``key`` set to ``value``."""
+def override(obj: Any, changes: Mapping[str, Any], where: str = "") -> Any:
+    """A copy of the dataclass tree ``obj`` with the fields at the dotted keys of ``changes`` set.
+
+    Every key and value is checked before anything is built; each level is then rebuilt once with all of its
+    changes (so that checks relating two fields, such as ``top_b <= directions``, see the final values).
+    """
     cls = type(obj)
-    head, _, rest = key.partition(".")
-    full = f"{where}.{head}" if where else head
-    if head not in _fields(cls):
-        raise _unknown(cls, head, where)
-    t = _hints(cls)[head]
-    current = getattr(obj, head)
-    if rest:
+    hints = _hints(cls)
+    direct: dict[str, Any] = {}
+    sections: dict[str, dict[str, Any]] = {}
+    for key, value in changes.items():
+        head, _, rest = key.partition(".")
+        full = f"{where}.{head}" if where else head
+        if head not in _fields(cls):
+            raise _unknown(cls, head, where)
+        t = hints[head]
         inner, _ = _optional(t)
-        if _is_dataclass_type(inner):
-            if current is None:
-                current = inner()
-            new = override(current, rest, value, full)
+        if not rest:
+            direct[head] = coerce(value, t, full)
+        elif _is_dataclass_type(inner):
+            sections.setdefault(head, {})[rest] = value
         elif _mapping_value(t) is not None:
-            new = dict(current or {})
-            new[rest] = coerce(value, _mapping_value(t), f"{full}.{rest}")
+            merged = direct.setdefault(head, dict(getattr(obj, head) or {}))
+            merged[rest] = coerce(value, _mapping_value(t), f"{full}.{rest}")
         else:
             raise ConfigError(f"{full} is not a section; set {full}=<value> ({_describe(t)})")
-    else:
-        new = coerce(value, t, full)
-    return _construct(cls, {head: new}, where, base=obj)
+    for head, sub in sections.items():
+        base = direct.get(head, getattr(obj, head))
+        if base is None:
+            base = _optional(hints[head])[0]()
+        direct[head] = override(base, sub, f"{where}.{head}" if where else head)
+    return _construct(cls, direct, where, base=obj) if direct else obj
 
 
 def to_data(obj: Any) -> Any:
