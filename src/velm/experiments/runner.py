@@ -8,6 +8,7 @@ a cell killed half-way continues from its own last checkpoint.
 
 from __future__ import annotations
 
+import enum
 import json
 import logging
 import os
@@ -22,17 +23,28 @@ from typing import Any, Callable
 from velm.errors import ConfigError
 from velm.experiments.grid import Cell, Grid, grid_from_dict, load_grid
 
-__all__ = ["run", "CellOutcome", "ExperimentResult", "cell_finished"]
+__all__ = ["run", "CellStatus", "CellOutcome", "ExperimentResult", "cell_finished"]
 
 log = logging.getLogger(__name__)
 
 ProgressFn = Callable[[dict], None]
 
 
+class CellStatus(str, enum.Enum):
+    """How a cell of a grid ended in this driver session (the ``status`` of status.json)."""
+
+    FINISHED = "finished"
+    FAILED = "failed"
+    SKIPPED = "skipped (already finished)"
+
+    def __str__(self) -> str:
+        return self.value
+
+
 @dataclass
 class CellOutcome:
     id: str
-    status: str          # "finished", "failed", "skipped (already finished)"
+    status: CellStatus
     attempts: int
     seconds: float
     error: str = ""
@@ -47,7 +59,7 @@ class ExperimentResult:
 
     @property
     def failed(self) -> list[CellOutcome]:
-        return [o for o in self.outcomes if o.status == "failed"]
+        return [o for o in self.outcomes if o.status is CellStatus.FAILED]
 
 
 def cell_finished(cell_dir: Path) -> bool:
@@ -91,7 +103,8 @@ def _write_status(path: Path, outcomes: dict[str, CellOutcome], earlier: dict[st
     records = {}
     for k, v in outcomes.items():
         old = earlier.get(k)
-        records[k] = old if v.status.startswith("skipped") and old and old.get("status") == "finished" else asdict(v)
+        keep = v.status is CellStatus.SKIPPED and old and old.get("status") == CellStatus.FINISHED.value
+        records[k] = old if keep else {**asdict(v), "status": v.status.value}
     tmp = path / ".status.json.tmp"
     tmp.write_text(json.dumps(records, indent=2))
     os.replace(tmp, path / "status.json")
@@ -191,7 +204,7 @@ def run(grid: Grid | str | Path | dict, out: str | Path = "experiments", *, back
     for cell in grid.cells():
         d = root / "cells" / cell.id
         if cell_finished(d):
-            outcomes[cell.id] = CellOutcome(cell.id, "skipped (already finished)", 0, 0.0)
+            outcomes[cell.id] = CellOutcome(cell.id, CellStatus.SKIPPED, 0, 0.0)
         else:
             jobs.append((cell, d))
     total = len(grid.cells())
@@ -210,14 +223,14 @@ def run(grid: Grid | str | Path | dict, out: str | Path = "experiments", *, back
         if out["ok"]:
             counts["done"] += 1
             cell_seconds.append(out["seconds"])
-            outcomes[cell.id] = CellOutcome(cell.id, "finished", attempts[cell.id], out["seconds"])
+            outcomes[cell.id] = CellOutcome(cell.id, CellStatus.FINISHED, attempts[cell.id], out["seconds"])
             retry = False
         elif attempts[cell.id] <= grid.retries:
             log.warning("cell %s failed (attempt %d), retrying: %s", cell.id, attempts[cell.id], out["error"])
             retry = True
         else:
             counts["failed"] += 1
-            outcomes[cell.id] = CellOutcome(cell.id, "failed", attempts[cell.id], out["seconds"], out["error"])
+            outcomes[cell.id] = CellOutcome(cell.id, CellStatus.FAILED, attempts[cell.id], out["seconds"], out["error"])
             retry = False
         _write_status(root, outcomes, earlier)
         left = total - counts["done"] - counts["failed"]
