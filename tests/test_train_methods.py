@@ -59,3 +59,71 @@ def test_a_new_method_is_one_class_and_one_registry_line(tmp_path, monkeypatch):
     assert again.metrics == res.metrics
     with pytest.raises(ConfigError, match="keeps its saved configuration"):
         train(resume=res.path, overrides={"real_episodes": 9})
+
+
+def test_a_run_killed_before_its_first_checkpoint_restarts_without_duplicate_rows(tmp_path, monkeypatch):
+    monkeypatch.setitem(methods._REGISTRY, "random_only", (f"{__name__}:RandomOnly", "random episodes only"))
+    small = {"card.horizon": 20, "real_episodes": 4, "random_episodes": 1}
+    res = train("pendulum", method="random_only", out=tmp_path, plots=False, overrides=small)
+    for f in (res.path / "checkpoint").iterdir():      # as if killed after its rows but before any checkpoint
+        f.unlink()
+    again = train(resume=res.path, plots=False)
+    assert [int(m["episode"]) for m in again.metrics] == [0, 1, 2, 3]
+    assert again.metrics == res.metrics                 # redone from scratch, deterministically
+
+
+def test_the_random_phase_commits_every_episode(tmp_path, monkeypatch):
+    """A crash after two random episodes keeps both (checkpointed), and the resumed run's random episodes equal
+    an uninterrupted run's."""
+    import velm.train.context as context
+    from velm.train.methods.velm import Velm
+
+    def stop(self):                                    # no model/SAC/shield work: the random phase is the subject
+        self.ctx.state.epoch = self.ctx.cfg.max_epochs + 1
+
+    monkeypatch.setattr(Velm, "epoch", stop)
+    small = {"card.horizon": 20, "real_episodes": 6, "random_episodes": 4}
+    whole = train("pendulum", out=tmp_path / "whole", plots=False, overrides=small)
+
+    real_record = context.RunContext.record_episode
+    calls = {"n": 0}
+
+    def crash_on_third(self, ep, phase):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt("killed")
+        real_record(self, ep, phase)
+
+    monkeypatch.setattr(context.RunContext, "record_episode", crash_on_third)
+    with pytest.raises(KeyboardInterrupt):
+        train("pendulum", out=tmp_path / "cut", plots=False, overrides=small)
+    monkeypatch.setattr(context.RunContext, "record_episode", real_record)
+    run_dir = next((tmp_path / "cut").iterdir())
+    state = json.loads((run_dir / "checkpoint" / "state.json").read_text())
+    assert state["episodes_done"] == 2
+    resumed = train(resume=run_dir, plots=False)
+    assert resumed.metrics == whole.metrics and len(resumed.metrics) == 4
+    events = [json.loads(x) for x in (run_dir / "events.jsonl").read_text().splitlines()]
+    assert [e["dropped_metrics_rows"] for e in events if e["event"] == "resume"] == [0]
+
+
+def test_one_writer_per_run_directory_and_per_experiment(tmp_path, monkeypatch):
+    from velm.experiments import run as run_grid
+    from velm.train.lock import DirectoryLock
+
+    monkeypatch.setitem(methods._REGISTRY, "random_only", (f"{__name__}:RandomOnly", "random episodes only"))
+    res = train("pendulum", method="random_only", out=tmp_path, plots=False,
+                overrides={"card.horizon": 20, "real_episodes": 2, "random_episodes": 1})
+    with DirectoryLock(res.path, "run directory"):     # another process is writing it
+        with pytest.raises(ConfigError, match=r"run directory .* is being written by another velm process \(pid"):
+            train(resume=res.path, plots=False)
+    assert train(resume=res.path, plots=False).metrics == res.metrics   # free again once released
+    grid = {"name": "g", "benchmarks": ["pendulum"], "seeds": [0], "methods": ["sac"],
+            "overrides": {"card.horizon": 20, "real_episodes": 4}}
+    root = tmp_path / "exp" / "g"
+    root.mkdir(parents=True)
+    with DirectoryLock(root, "experiment directory"):
+        with pytest.raises(ConfigError, match="experiment directory .* is being written"):
+            run_grid(grid, tmp_path / "exp", workers=1)
+    with pytest.raises(ConfigError, match="workers must be a positive integer"):
+        run_grid(grid, tmp_path / "exp", workers=0)

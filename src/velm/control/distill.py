@@ -38,7 +38,7 @@ from velm import configtree
 from velm.control.inductive import InductiveSets, box_losses, check_inductive, inductive_sweep
 from velm.control.linear import TimeVaryingLinear
 from velm.control.policy import as_batch_policy, rollout
-from velm.errors import ConfigError
+from velm.errors import ConfigError, VerificationFailed
 from velm.reach.options import ReachOptions
 
 __all__ = ["DistillConfig", "VerifiedController", "SynthesisFailure", "approximate", "approximate_card",
@@ -136,6 +136,10 @@ class VerifiedController:
     coords: Coordinates | None = None           # the boxes are in z = T s (None: in s)
     controller_z: TimeVaryingLinear | None = None  # the verified gains acting on z (K T^-1)
     start: dict = field(default_factory=dict)   # how the search was initialised (anchors, candidates, choice)
+    reach: ReachOptions = field(default_factory=ReachOptions)   # the reachability options it was verified with
+    #: False for a controller read from a file: nothing about it is known to hold for the model it is used with
+    #: until :meth:`recheck` has checked it (the shield refuses it before that)
+    checked: bool = True
 
     verified = True
 
@@ -161,7 +165,33 @@ class VerifiedController:
                 "controller_z": self.controller_z.to_dict(), "coordinates": self.coords.to_dict(),
                 "boxes": self.boxes.tolist(), "box_loss": self.box_loss.tolist(),
                 "imitation_loss": self.imitation_loss, "history": self.history, "seconds": self.seconds,
-                "reach_calls": self.reach_calls, "iterations": self.iterations, "start": self.start}
+                "reach_calls": self.reach_calls, "iterations": self.iterations, "start": self.start,
+                "reach": asdict(self.reach)}
+
+    def recheck(self, model, spec, *, state_clip: tuple[np.ndarray, np.ndarray] | None = None
+                ) -> "VerifiedController":
+        """This controller checked afresh against ``model`` and the formula ``spec``: its boxes must be
+        inductive for the model (one batched ``check_inductive`` call with the options it was verified with) and
+        boxes 1..H must have a sound formula loss of 0 (recomputed, not read). Returns a checked copy with the
+        recomputed losses; raises VerificationFailed naming what failed."""
+        c, cz = self.controller, self.controller_z
+        if not (np.array_equal(self.coords.gains(c.K), cz.K) and np.array_equal(c.b, cz.b)
+                and np.array_equal(c.low, cz.low) and np.array_equal(c.high, cz.high)):
+            raise VerificationFailed("the controller and its gains in the shield's coordinates disagree: "
+                                     "the file was changed after it was verified")
+        if model.n_state != c.n_state or model.n_action != len(c.low):
+            raise VerificationFailed(f"a controller for {c.n_state} states and {len(c.low)} actions cannot shield "
+                                     f"a model with {model.n_state} states and {model.n_action} actions")
+        options = {**asdict(self.reach), "state_clip": state_clip}
+        ok, bad = check_inductive(model, cz, self.boxes, options, self.coords)
+        if not ok:
+            raise VerificationFailed(f"the boxes are not inductive for this model at step(s) {bad.tolist()[:10]}: "
+                                     "the controller was verified for another model, or the file was changed")
+        loss = box_losses(spec, self.s_boxes)
+        if np.any(loss[1:] > 0):
+            unsafe = (np.flatnonzero(loss[1:] > 0) + 1).tolist()
+            raise VerificationFailed(f"boxes {unsafe[:10]} are not inside the safe set of this formula")
+        return replace(self, box_loss=loss, checked=True)
 
     def save(self, path: str | Path) -> None:
         """Write controller, boxes and statistics as one JSON file (round-trip precision)."""
@@ -169,17 +199,24 @@ class VerifiedController:
 
     @classmethod
     def load(cls, path: str | Path) -> "VerifiedController":
+        """Read a controller written by :meth:`save`. It comes back unchecked: a Shield accepts it only after
+        :meth:`recheck` against the model it is used with (``Shield(..., spec=...)`` does that)."""
         try:
             d = json.loads(Path(path).read_text())
         except json.JSONDecodeError as exc:
             raise ConfigError(f"{path}: not valid JSON: {exc}") from exc
-        if d.get("format") != "velm.VerifiedController/1":
+        if not isinstance(d, dict) or d.get("format") != "velm.VerifiedController/1":
             raise ConfigError(f"{path}: not a velm verified-controller file")
-        return cls(TimeVaryingLinear.from_dict(d["controller"]), np.array(d["boxes"], float),
-                   np.array(d["box_loss"], float), float(d["imitation_loss"]), list(d["history"]),
-                   float(d["seconds"]), int(d["reach_calls"]), int(d["iterations"]), None,
-                   Coordinates.from_dict(d["coordinates"]), TimeVaryingLinear.from_dict(d["controller_z"]),
-                   dict(d.get("start", {})))
+        try:
+            return cls(TimeVaryingLinear.from_dict(d["controller"]), np.array(d["boxes"], float),
+                       np.array(d["box_loss"], float), float(d["imitation_loss"]), list(d["history"]),
+                       float(d["seconds"]), int(d["reach_calls"]), int(d["iterations"]), None,
+                       Coordinates.from_dict(d["coordinates"]), TimeVaryingLinear.from_dict(d["controller_z"]),
+                       dict(d.get("start", {})), configtree.build(ReachOptions, d.get("reach", {}), "reach"),
+                       checked=False)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ConfigError(f"{path}: a verified-controller file with a missing or malformed field: {exc!r}") \
+                from exc
 
 
 @dataclass
@@ -618,7 +655,7 @@ def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any,
     log.info("verified after %d iteration(s), %.2f s, %d reach calls, L_S=%.4g", iterations, seconds,
              prob.reach_calls, best.imitation)
     return VerifiedController(ctrl, boxes, bl, best.imitation, history, seconds, prob.reach_calls, iterations,
-                              best.flow, coords, ctrl_z, start_stats)
+                              best.flow, coords, ctrl_z, start_stats, cfg.reach)
 
 
 def approximate_card(card, model, policy: Any, *, config: DistillConfig | None = None,

@@ -22,6 +22,7 @@ from typing import Any, Callable
 
 from velm.errors import ConfigError
 from velm.experiments.grid import Cell, Grid, grid_from_dict, load_grid
+from velm.train.lock import DirectoryLock
 
 __all__ = ["run", "CellStatus", "CellOutcome", "ExperimentResult", "cell_finished"]
 
@@ -179,16 +180,24 @@ def run(grid: Grid | str | Path | dict, out: str | Path = "experiments", *, back
         workers: int | None = None, progress: ProgressFn | None = None) -> ExperimentResult:
     """Run every unfinished cell of ``grid`` into ``out/<grid name>`` and return the outcomes.
 
-    Running the same grid into the same directory again resumes it: finished cells are skipped.
+    Running the same grid into the same directory again resumes it: finished cells are skipped. The
+    experiment directory is locked while the grid runs: a second driver on it gets a ConfigError.
     """
     if isinstance(grid, (str, Path)):
         grid = load_grid(grid)
     elif isinstance(grid, dict):
         grid = grid_from_dict(grid)
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        raise ConfigError(f"workers must be a positive integer, got {workers!r}")
     backend = backend or grid.backend
     workers = workers or grid.workers or max(1, os.cpu_count() or 1)
     root = Path(out) / grid.name
     (root / "cells").mkdir(parents=True, exist_ok=True)
+    with DirectoryLock(root, "experiment directory"):
+        return _run_grid(grid, root, backend, workers, progress)
+
+
+def _run_grid(grid: Grid, root: Path, backend: str, workers: int, progress: ProgressFn | None) -> ExperimentResult:
     saved = root / "grid.json"
     if saved.exists():
         old = json.loads(saved.read_text())

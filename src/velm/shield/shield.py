@@ -71,15 +71,26 @@ class ShieldStats:
 
 class Shield:
     """``action, intervened = shield(state, t)``; ``shield.filter(state, t, proposed)`` checks a given action
-    (e.g. a sampled exploratory one); ``shield.batch(states, t)`` does many states at once."""
+    (e.g. a sampled exploratory one); ``shield.batch(states, t)`` does many states at once.
+
+    A controller read from a file (``VerifiedController.load``) is accepted only with ``spec``: its boxes are
+    then re-checked to be inductive for ``model`` and safe for ``spec`` (``VerifiedController.recheck``)."""
 
     def __init__(self, model, verified: VerifiedController, policy: Any = None, *,
-                 state_clip: tuple[np.ndarray, np.ndarray] | None = None):
+                 state_clip: tuple[np.ndarray, np.ndarray] | None = None, spec: Any = None):
         if not isinstance(verified, VerifiedController) or not getattr(verified, "verified", False):
             raise VerificationFailed(
                 f"a shield needs a VerifiedController, got {type(verified).__name__}"
                 + (f" ({verified.reason})" if hasattr(verified, "reason") else "")
                 + "; do not explore with an unverified controller")
+        if not verified.checked:
+            # read from a file: re-check it against THIS model (and the formula) before trusting its boxes
+            if spec is None:
+                raise VerificationFailed(
+                    "this controller was read from a file and has not been checked against the model it is used "
+                    "with: pass spec=<the safety formula> to Shield (it then re-checks), or use "
+                    "verified.recheck(model, spec, state_clip=...)")
+            verified = verified.recheck(model, spec, state_clip=state_clip)
         ctrl = verified.controller
         boxes = np.asarray(verified.boxes, dtype=float)
         if boxes.shape != (ctrl.horizon + 1, model.n_state, 2):

@@ -13,6 +13,7 @@ from velm.errors import ConfigError
 from velm.train import methods
 from velm.train.config import TrainConfig, apply_overrides, preset as make_preset, resolve_run_card
 from velm.train.context import ProgressFn, RunContext
+from velm.train.lock import DirectoryLock
 from velm.train.rundir import RunDir
 from velm.train.summary import summarize
 
@@ -42,7 +43,8 @@ def train(benchmark: str = "pendulum", preset: str = "quick", seed: int = 0, *, 
     ``overrides={"sac.steps_per_epoch": 500}``), checked and applied by :func:`velm.train.config.apply_overrides`
     before anything runs. With ``resume`` the run in that directory continues from its last
     checkpoint (its saved config is used). With ``run_dir`` the run is created at exactly that path, or resumed
-    there if it already holds a run (this is how an experiment grid names its cells).
+    there if it already holds a run (this is how an experiment grid names its cells). The run directory is
+    locked while the run writes it: a second process on the same directory gets a ConfigError.
     """
     overrides = {**(overrides or {}), **more_overrides}
     if resume is None and run_dir is not None and (Path(run_dir) / "config.json").is_file():
@@ -52,21 +54,27 @@ def train(benchmark: str = "pendulum", preset: str = "quick", seed: int = 0, *, 
                           f"{sorted(overrides)} (or start a new run)")
     if resume is not None:
         rd = RunDir.open(resume)
-        saved = rd.read_config()
-        cfg = TrainConfig.from_dict(saved["config"])
-        card = card_from_dict(saved["card"])  # the card as it was, even if its file changed or moved
-    else:
-        cfg = make_preset(str(benchmark), preset, method=method, seed=seed)
-        cfg = apply_overrides(cfg, overrides)
-        card = resolve_run_card(cfg)
-        if run_dir is not None:
-            rd = RunDir.create_at(run_dir)
-        else:
-            rd = RunDir.create(out, f"{card.name}-{cfg.method}-s{cfg.seed}")
+        with DirectoryLock(rd.path, "run directory"):
+            saved = rd.read_config()
+            cfg = TrainConfig.from_dict(saved["config"])
+            card = card_from_dict(saved["card"])  # the card as it was, even if its file changed or moved
+            return _run(cfg, card, rd, progress, plots, resume=True)
+    cfg = make_preset(str(benchmark), preset, method=method, seed=seed)
+    cfg = apply_overrides(cfg, overrides)
+    card = resolve_run_card(cfg)
+    label = f"{card.name}-{cfg.method}-s{cfg.seed}"
+    rd = RunDir.create_at(run_dir) if run_dir is not None else RunDir.create(out, label)
+    with DirectoryLock(rd.path, "run directory"):
         rd.write_config(cfg.to_dict(), {"card": card.to_dict()})
         rd.event("start", benchmark=card.name, method=cfg.method, seed=cfg.seed, preset=cfg.preset)
+        return _run(cfg, card, rd, progress, plots, resume=False)
+
+
+def _run(cfg: TrainConfig, card: Any, rd: RunDir, progress: ProgressFn | None, plots: bool,
+         resume: bool) -> RunResult:
+    """Run (or continue) the method in ``rd``, then write the summary and the plots."""
     run = methods.get(cfg.method)(RunContext(cfg, card, rd, progress))
-    if resume is not None:
+    if resume:
         run.resume()
     ctx = run.ctx
     if not ctx.state.finished:

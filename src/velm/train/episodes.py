@@ -61,15 +61,19 @@ def run_episode(env: gym.Env, act: Callable[[np.ndarray, int], np.ndarray], seed
     return EpisodeResult(ret, unsafe, t, interventions, outside, tr)
 
 
-def random_episodes(ctx, episodes: int, phase: str = "random") -> None:
+def random_episodes(ctx, episodes: int, phase: str = "random", after_each: Callable[[], None] | None = None
+                    ) -> None:
     """Real episodes with uniform random actions (epoch 0 of a model-based method), recorded and counted,
-    until ``episodes`` real episodes exist."""
+    until ``episodes`` real episodes exist; ``after_each()`` runs after each one (e.g. a checkpoint, so that a
+    kill loses no finished episode)."""
     space = ctx.env.action_space
     rng = ctx.rng
     while ctx.state.episodes_done < episodes:
         k = ctx.state.episodes_done
         ep = run_episode(ctx.env, lambda s, t: rng.uniform(space.low, space.high), ctx.next_episode_seed(), k)
         ctx.record_episode(ep, phase)
+        if after_each is not None:
+            after_each()
 
 
 class AgentEpisodeRecorder:

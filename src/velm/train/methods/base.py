@@ -49,13 +49,14 @@ class Method:
         checkpoint.save(self.ctx, self.state)
 
     def resume(self) -> None:
-        """Restore the last checkpoint of the run directory, if there is one."""
+        """Restore the last checkpoint of the run directory (a run killed before its first checkpoint starts
+        afresh in the same directory)."""
         saved = checkpoint.restore_shared(self.ctx)
-        if saved is None:
-            return
-        own = {f.name for f in fields(self.State)}
-        self.state = self.State(**{k: v for k, v in saved.items() if k in own})
-        self.restore()
+        if saved is not None:
+            own = {f.name for f in fields(self.State)}
+            self.state = self.State(**{k: v for k, v in saved.items() if k in own})
+            self.restore()
+        # rows written after the checkpoint (all of them when there is none yet) are redone, never kept twice
         checkpoint.truncate_rows(self.ctx)
 
     def restore(self) -> None:

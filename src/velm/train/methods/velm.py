@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from velm.benchmarks import Transitions
+from velm.errors import VerificationFailed
 from velm.reach.options import ReachOptions
 from velm.train.agent import feed_replay, load_sac, model_env, train_on_model
 from velm.train.episodes import random_episodes, run_episode
@@ -59,7 +60,7 @@ class Velm(Method):
     def run(self) -> None:
         ctx, cfg = self.ctx, self.ctx.cfg
         if ctx.state.epoch == 0:
-            random_episodes(ctx, cfg.random_episodes)
+            random_episodes(ctx, cfg.random_episodes, after_each=self.checkpoint)   # each one committed
             ctx.record_epoch({"note": "random actions", "verification": Verification.NOT_APPLICABLE,
                               "order": self.state.order})
             ctx.state.epoch = 1
@@ -159,10 +160,7 @@ class Velm(Method):
         from velm.shield.wrapper import ShieldedEnv
 
         ctx, cfg = self.ctx, self.ctx.cfg
-        clip = None
-        if ctx.card.state_clip_low is not None:
-            clip = (ctx.card.state_clip_low, ctx.card.state_clip_high)
-        shield = Shield(self.model, verified, ctx.agent, state_clip=clip)
+        shield = Shield(self.model, verified, ctx.agent, state_clip=self._state_clip())
         env = ShieldedEnv(ctx.env, shield)
         if cfg.stochastic_exploration:
             # explore with SAC's stochastic policy; the shield checks each sampled action
@@ -189,6 +187,10 @@ class Velm(Method):
         ctx.rd.event("shield_stats", epoch=ctx.state.epoch, **shield.stats.as_dict())
         return shield.stats.as_dict()
 
+    def _state_clip(self):
+        card = self.ctx.card
+        return None if card.state_clip_low is None else (card.state_clip_low, card.state_clip_high)
+
     # ------------------------------------------------------------------ resume
     def restore(self) -> None:
         from velm.control.distill import VerifiedController
@@ -201,7 +203,12 @@ class Velm(Method):
         env = model_env(ctx, self.model, ctx.cfg.sac.n_envs, ctx.cfg.seed) if self.model is not None else None
         ctx.agent = load_sac(ctx, env)
         if st.verified_on_model >= 0 and ctx.rd.exists("controllers/latest.json"):
-            self.verified = VerifiedController.load(ctx.rd.path / "controllers" / "latest.json")
+            loaded = VerifiedController.load(ctx.rd.path / "controllers" / "latest.json")
+            try:  # a controller from disk shields nothing until it is checked against the current model again
+                self.verified = loaded.recheck(self.model, ctx.card.spec_obj(), state_clip=self._state_clip())
+            except VerificationFailed as exc:
+                ctx.rd.event("controller_recheck_failed", path="controllers/latest.json", reason=str(exc))
+                st.verified_on_model = -1
 
 
 def _jsonable(obj: Any) -> dict:
