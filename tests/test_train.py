@@ -247,3 +247,65 @@ def test_diverging_sac_baseline_stops_with_a_reason_and_keeps_its_episodes(tmp_p
     assert json.loads((res.path / "summary.json").read_text())["stop_reason"] == res.summary["stop_reason"]
     events = [json.loads(line)["event"] for line in (res.path / "events.jsonl").read_text().splitlines()]
     assert "sac_diverged" in events and events[-1] == "finished"
+
+
+def test_a_crash_between_shielded_episodes_loses_and_repeats_nothing(tmp_path, monkeypatch):
+    """Every shielded episode is committed with the checkpoint: a run that dies after the first shielded
+    episode of epoch 1 resumes with the second one, and ends with the uninterrupted run's metrics."""
+    import velm.train.context as context
+
+    small = {**TINY, "real_episodes": 6, "max_epochs": 1}
+    whole = train("pendulum", "quick", seed=2, out=tmp_path / "whole", plots=False, **small)
+    shielded = [m for m in whole.metrics if m["phase"] == "shielded"]
+    if len(shielded) < 2:
+        pytest.skip("epoch 1 did not verify with this seed: nothing to interrupt")
+    real_record = context.RunContext.record_episode
+    calls = {"n": 0}
+
+    def crash_on_sixth(self, ep, phase):
+        calls["n"] += 1
+        if calls["n"] == 6:
+            raise KeyboardInterrupt("killed")
+        real_record(self, ep, phase)
+
+    monkeypatch.setattr(context.RunContext, "record_episode", crash_on_sixth)
+    with pytest.raises(KeyboardInterrupt):
+        train("pendulum", "quick", seed=2, out=tmp_path / "cut", plots=False, **small)
+    monkeypatch.setattr(context.RunContext, "record_episode", real_record)
+    run_dir = next((tmp_path / "cut").iterdir())
+    state = json.loads((run_dir / "checkpoint" / "state.json").read_text())
+    assert state["episodes_done"] == 5 and state["exploring"]
+    resumed = train(resume=run_dir, plots=False)
+    assert resumed.metrics == whole.metrics
+    timing = ("model_seconds", "network_seconds", "shield_seconds")
+    strip = lambda rows: [{k: v for k, v in r.items() if k not in timing} for r in rows]  # noqa: E731
+    assert strip(resumed.epochs) == strip(whole.epochs)
+    events = [json.loads(x) for x in (run_dir / "events.jsonl").read_text().splitlines()]
+    assert [e["dropped_metrics_rows"] for e in events if e["event"] == "resume"] == [0]
+    assert sum(1 for e in events if e["event"] == "model_learned") == 1   # steps 1-3 were not redone
+
+
+def test_a_crash_during_sac_training_resumes_to_the_uninterrupted_run(tmp_path, monkeypatch):
+    """Killed while SAC trains in epoch 2 (the agent is in the checkpoint of epoch 1): the resumed run redoes
+    epoch 2 and ends with the same rows as the run that was never interrupted (every generator is restored)."""
+    import velm.train.methods.velm as velm_method
+
+    small = {**TINY, "real_episodes": 8, "episodes_per_epoch": 2, "max_epochs": 2}
+    whole = train("pendulum", "quick", seed=0, out=tmp_path / "whole", plots=False, **small)
+    if len(whole.epochs) < 3:
+        pytest.skip("the run ended before epoch 2")
+    real_train = velm_method.train_on_model
+
+    def crash_in_epoch_2(ctx, model, steps):
+        if ctx.state.epoch == 2:
+            real_train(ctx, model, steps // 2)        # part of the training happens, then the process dies
+            raise KeyboardInterrupt("killed")
+        return real_train(ctx, model, steps)
+
+    monkeypatch.setattr(velm_method, "train_on_model", crash_in_epoch_2)
+    with pytest.raises(KeyboardInterrupt):
+        train("pendulum", "quick", seed=0, out=tmp_path / "cut", plots=False, **small)
+    monkeypatch.setattr(velm_method, "train_on_model", real_train)
+    run_dir = next((tmp_path / "cut").iterdir())
+    resumed = train(resume=run_dir, plots=False)
+    assert resumed.metrics == whole.metrics

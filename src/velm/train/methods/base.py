@@ -53,9 +53,11 @@ class Method:
         afresh in the same directory)."""
         saved = checkpoint.restore_shared(self.ctx)
         if saved is not None:
+            fields_, rngs = saved
             own = {f.name for f in fields(self.State)}
-            self.state = self.State(**{k: v for k, v in saved.items() if k in own})
+            self.state = self.State(**{k: v for k, v in fields_.items() if k in own})
             self.restore()
+            checkpoint.restore_rngs(self.ctx, rngs)   # last: loading an agent re-seeds the global generators
         # rows written after the checkpoint (all of them when there is none yet) are redone, never kept twice
         checkpoint.truncate_rows(self.ctx)
 

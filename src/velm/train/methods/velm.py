@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -25,6 +25,8 @@ import numpy as np
 from velm.benchmarks import Transitions
 from velm.errors import VerificationFailed
 from velm.reach.options import ReachOptions
+from velm.shield.shield import ShieldStats
+from velm.train import checkpoint
 from velm.train.agent import feed_replay, load_sac, model_env, train_on_model
 from velm.train.episodes import random_episodes, run_episode
 from velm.train.methods.base import Method
@@ -41,6 +43,13 @@ class VelmState:
     fitted_on: int = 0                  # transitions the current model was learned from
     verified_on_model: int = -1         # model index of the last verified controller (-1: none)
     order: int = ReachOptions.order     # Taylor-model order the next verification starts with
+    # an epoch whose shielded episodes are under way: committed once its controller is chosen and after each
+    # episode, so that a resumed run continues with the next episode (no finished episode lost or repeated)
+    exploring: bool = False
+    explore_from: int = 0               # index of the epoch's first shielded episode
+    explore_to: int = 0                 # one past its last
+    epoch_row: dict = field(default_factory=dict)      # the epoch's epochs.csv row so far
+    shield_stats: dict = field(default_factory=dict)   # the epoch's shield counters so far
 
 
 class Velm(Method):
@@ -69,6 +78,24 @@ class Velm(Method):
             self.epoch()
 
     def epoch(self) -> None:
+        st = self.state
+        if not st.exploring:        # a resumed epoch whose shielded episodes are under way skips steps 1-3
+            row = self.model_network_shield()
+            if row["verification"] is Verification.NO_EXPLORATION:
+                self.end_epoch(row)
+                return
+            self.start_exploring(row)
+        row = dict(st.epoch_row)
+        if self.verified is not None:
+            self.shielded_episodes()
+            if row["verification"] == Verification.VERIFIED:
+                row["note"] = f"intervention rate {ShieldStats(**st.shield_stats).intervention_rate:.3f}"
+        else:   # resumed, and the saved controller failed its re-check (see restore): explore no further
+            row["note"] = "exploration stopped on resume: the saved controller failed its re-check"
+        self.end_epoch(row)
+
+    def model_network_shield(self) -> dict:
+        """Steps 1-3 of an epoch; returns its epochs.csv row (``self.verified``: the controller to explore with)."""
         ctx, cfg, st, epoch = self.ctx, self.ctx.cfg, self.state, self.ctx.state.epoch
         # 1. model
         ctx.progress({"kind": "phase", "epoch": epoch, "phase": "model"})
@@ -99,7 +126,6 @@ class Velm(Method):
                "confidence": self.model.confidence,
                "theorem1_bound": (1.0 - delta) ** ctx.card.horizon if delta is not None else "",
                "order": order}
-        # 4. explore through the shield
         if result.verified:
             st.order = order
             self.verified = result
@@ -107,18 +133,28 @@ class Velm(Method):
             text = json.dumps(result.to_dict())
             ctx.rd.write_text(f"controllers/epoch_{epoch}.json", text)
             ctx.rd.write_text("controllers/latest.json", text)
-            stats = self.shielded_episodes(result)
             row.update({"verification": Verification.VERIFIED, "verify_iterations": result.iterations,
-                        "reach_calls": result.reach_calls, "imitation_loss": result.imitation_loss,
-                        "note": f"intervention rate {stats['intervention_rate']:.3f}"})
+                        "reach_calls": result.reach_calls, "imitation_loss": result.imitation_loss})
         elif self.verified is not None and st.verified_on_model == st.model_index:
             # the model did not change since the last verified controller: its inductive boxes still hold
-            self.shielded_episodes(self.verified)
             row.update({"verification": Verification.REUSED, "verify_iterations": "", "note": result.reason[:200]})
         else:
             row.update({"verification": Verification.NO_EXPLORATION, "note": result.reason[:200]})
             ctx.rd.event("no_exploration", epoch=epoch, reason=result.reason)
+        return row
+
+    def start_exploring(self, row: dict) -> None:
+        """Commit the epoch's steps 1-3: its row so far and the shielded episodes it will play."""
+        ctx, st = self.ctx, self.state
+        st.exploring, st.epoch_row, st.shield_stats = True, row, {}
+        st.explore_from = ctx.state.episodes_done
+        st.explore_to = st.explore_from + min(ctx.cfg.episodes_per_epoch, ctx.budget_left)
+        self.checkpoint()
+
+    def end_epoch(self, row: dict) -> None:
+        ctx, st = self.ctx, self.state
         ctx.record_epoch(row)
+        st.exploring, st.epoch_row, st.shield_stats = False, {}, {}
         ctx.state.epoch += 1
         self.checkpoint()
 
@@ -154,13 +190,16 @@ class Velm(Method):
         config = replace(base, reach=replace(base.reach, order=order), seed=ctx.cfg.seed + ctx.state.epoch)
         return approximate_card(ctx.card, self.model, ctx.agent, config=config)
 
-    def shielded_episodes(self, verified) -> dict:
-        """Step 4: real episodes through the shield; trajectories saved for the plots; the shield's stats."""
+    def shielded_episodes(self) -> None:
+        """Step 4: real episodes through the shield built on ``self.verified``, from the next one not yet played
+        to ``explore_to``; each episode, its trajectory (for the plots) and the shield's counters are committed."""
         from velm.shield import Shield
         from velm.shield.wrapper import ShieldedEnv
 
-        ctx, cfg = self.ctx, self.ctx.cfg
-        shield = Shield(self.model, verified, ctx.agent, state_clip=self._state_clip())
+        ctx, cfg, st = self.ctx, self.ctx.cfg, self.state
+        shield = Shield(self.model, self.verified, ctx.agent, state_clip=self._state_clip())
+        if st.shield_stats:
+            shield.stats = ShieldStats(**st.shield_stats)
         env = ShieldedEnv(ctx.env, shield)
         if cfg.stochastic_exploration:
             # explore with SAC's stochastic policy; the shield checks each sampled action
@@ -170,9 +209,13 @@ class Velm(Method):
         else:
             def propose(s, t):
                 return env.proposal()       # SAC's deterministic action
-        n = min(cfg.episodes_per_epoch, ctx.budget_left)
+        traj = ctx.rd.path / "trajectories" / f"epoch_{ctx.state.epoch}.npz"
         saved: dict[str, np.ndarray] = {}
-        for e in range(n):
+        if ctx.state.episodes_done > st.explore_from and traj.exists():
+            with np.load(traj) as z:
+                saved = {k: z[k] for k in z.files}
+        while ctx.state.episodes_done < st.explore_to:
+            e = ctx.state.episodes_done - st.explore_from
             flags: list[bool] = []
             ep = run_episode(env, propose, ctx.next_episode_seed(), ctx.state.episodes_done,
                              on_step=lambda s, a, s2, t, info: flags.append(info["intervened"]))
@@ -181,11 +224,11 @@ class Velm(Method):
             saved[f"intervened_{e:03d}"] = np.array(flags, dtype=bool)
             if cfg.feed_real_to_sac:
                 feed_replay(ctx, ep.transitions)
-        (ctx.rd.path / "trajectories").mkdir(exist_ok=True)
-        for name in (f"epoch_{ctx.state.epoch}", "latest"):
-            np.savez(ctx.rd.path / "trajectories" / f"{name}.npz", **saved)
+            for name in (f"epoch_{ctx.state.epoch}", "latest"):
+                _save_npz(ctx.rd.path / "trajectories" / f"{name}.npz", saved)
+            st.shield_stats = asdict(shield.stats)
+            checkpoint.save(self.ctx, st, agent=cfg.feed_real_to_sac)   # the agent changes only when fed
         ctx.rd.event("shield_stats", epoch=ctx.state.epoch, **shield.stats.as_dict())
-        return shield.stats.as_dict()
 
     def _state_clip(self):
         card = self.ctx.card
@@ -202,13 +245,21 @@ class Velm(Method):
             self.model = SymbolicModel.from_json(text)
         env = model_env(ctx, self.model, ctx.cfg.sac.n_envs, ctx.cfg.seed) if self.model is not None else None
         ctx.agent = load_sac(ctx, env)
-        if st.verified_on_model >= 0 and ctx.rd.exists("controllers/latest.json"):
+        if st.verified_on_model == st.model_index >= 0 and ctx.rd.exists("controllers/latest.json"):
             loaded = VerifiedController.load(ctx.rd.path / "controllers" / "latest.json")
             try:  # a controller from disk shields nothing until it is checked against the current model again
                 self.verified = loaded.recheck(self.model, ctx.card.spec_obj(), state_clip=self._state_clip())
             except VerificationFailed as exc:
                 ctx.rd.event("controller_recheck_failed", path="controllers/latest.json", reason=str(exc))
                 st.verified_on_model = -1
+
+
+def _save_npz(path, arrays: dict) -> None:
+    """``np.savez`` written atomically (a kill mid-write leaves the previous file)."""
+    path.parent.mkdir(exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp.npz")
+    np.savez(tmp, **arrays)
+    tmp.replace(path)
 
 
 def _jsonable(obj: Any) -> dict:
