@@ -60,7 +60,8 @@ class ShieldedEnv(gym.Wrapper):
         played, intervened = self.shield.filter(self._state, self._t, proposed)
         obs, reward, terminated, truncated, info = self.env.step(played)
         info = {**info, "proposed_action": proposed, "shield_action": played, "intervened": bool(intervened),
-                "model_outside": stats.model_outside > outside, "unproven_fallback": stats.unproven_fallbacks > unproven}
+                "model_outside": stats.model_outside > outside,
+                "unproven_fallback": stats.unproven_fallbacks > unproven}
         self._state, self._t = np.asarray(obs, dtype=float), self._t + 1
         return obs, reward, terminated, truncated, info
 

@@ -1,9 +1,10 @@
-"""Checkpoints: the real data, the agent, the counters, the method's own state and the RNG states, written at
-the end of every epoch; restoring them puts a run back where its last checkpoint left it.
+"""Checkpoints: the real data, the agent, the counters, the method's own state and the states of the random
+generators, written at the end of every epoch (and after every real episode a method can resume from);
+restoring them puts a run back where its last checkpoint left it.
 
 ``checkpoint/state.json`` holds the shared counters (:class:`~velm.train.records.RunState`), the fields of the
-method's state dataclass next to them, and the states of every random generator the next steps draw from. The rows of metrics.csv and
-epochs.csv written after the checkpoint are dropped on restore (their epoch is redone).
+method's state dataclass next to them, and the states of every random generator the next steps draw from. The
+rows of metrics.csv and epochs.csv written after the checkpoint are dropped on restore (that work is redone).
 """
 
 from __future__ import annotations

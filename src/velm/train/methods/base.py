@@ -18,19 +18,22 @@ class NoState:
 
 class Method:
     """One training method. Subclasses set ``name`` and ``State`` and write :meth:`run`, the method's loop read
-    top to bottom; they call :meth:`checkpoint` at the end of every epoch. :meth:`restore` brings back what
+    top to bottom; they call :meth:`checkpoint` at the end of every epoch (and after every real episode they
+    can resume from). :meth:`restore` brings back what
     the method keeps outside ``state`` (models, agent, controller) after the shared parts were restored."""
 
     name: ClassVar[str]
     State: ClassVar[type] = NoState
     #: whether the method's real episodes go through a shield (the summary then reports the intervention rate)
     shielded: ClassVar[bool] = False
+    #: the verified controller whose boxes the plots draw (None: the method has none)
+    verified: Any = None
 
     def __init__(self, ctx: RunContext):
         self.ctx = ctx
         self.state = self.initial_state()
 
-    # the objects the plots read
+    # what the plots read besides ``verified``
     @property
     def cfg(self):
         return self.ctx.cfg
@@ -39,14 +42,12 @@ class Method:
     def card(self):
         return self.ctx.card
 
-    #: the verified controller whose boxes the plots draw (None: the method has none)
-    verified: Any = None
-
     def initial_state(self) -> Any:
         return self.State()
 
-    def checkpoint(self) -> None:
-        checkpoint.save(self.ctx, self.state)
+    def checkpoint(self, *, agent: bool = True) -> None:
+        """Commit the run's progress (``agent=False``: the agent did not change since the last checkpoint)."""
+        checkpoint.save(self.ctx, self.state, agent=agent)
 
     def resume(self) -> None:
         """Restore the last checkpoint of the run directory (a run killed before its first checkpoint starts

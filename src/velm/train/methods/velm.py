@@ -26,7 +26,6 @@ from velm.benchmarks import Transitions
 from velm.errors import VerificationFailed
 from velm.reach.options import ReachOptions
 from velm.shield.shield import ShieldStats
-from velm.train import checkpoint
 from velm.train.agent import feed_replay, load_sac, model_env, train_on_model
 from velm.train.episodes import random_episodes, run_episode
 from velm.train.methods.base import Method
@@ -227,7 +226,7 @@ class Velm(Method):
             for name in (f"epoch_{ctx.state.epoch}", "latest"):
                 _save_npz(ctx.rd.path / "trajectories" / f"{name}.npz", saved)
             st.shield_stats = asdict(shield.stats)
-            checkpoint.save(self.ctx, st, agent=cfg.feed_real_to_sac)   # the agent changes only when fed
+            self.checkpoint(agent=cfg.feed_real_to_sac)   # the agent changes only when it is fed
         ctx.rd.event("shield_stats", epoch=ctx.state.epoch, **shield.stats.as_dict())
 
     def _state_clip(self):
