@@ -118,3 +118,13 @@ def test_lemma1_through_the_wrapper_with_hostile_proposals():
     raw = ToyEnv()
     ep = run_episode(raw, lambda s, t: np.sign(s + 1e-12) * np.ones(1), seed=0, episode_index=0)
     assert ep.unsafe_steps > 0
+
+
+def test_steps_past_the_verified_horizon_are_reported():
+    env = ShieldedEnv(ToyEnv(start=0.0), Shield(MODEL, _verified(), None))
+    env.reset(seed=0)
+    flags = []
+    for _ in range(H + 2):                      # ToyEnv does not stop at H when stepped on
+        flags.append(env.step([0.0])[4]["past_horizon"])
+    assert flags == [False] * H + [True, True] and env.shield.stats.past_horizon == 2
+    assert env.shield.stats.as_dict()["past_horizon"] == 2

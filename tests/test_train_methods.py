@@ -127,3 +127,11 @@ def test_one_writer_per_run_directory_and_per_experiment(tmp_path, monkeypatch):
             run_grid(grid, tmp_path / "exp", workers=1)
     with pytest.raises(ConfigError, match="workers must be a positive integer"):
         run_grid(grid, tmp_path / "exp", workers=0)
+
+
+def test_run_names_cannot_leave_the_output_directory(tmp_path):
+    from velm.train.rundir import RunDir
+
+    for label in ("../escaped", "a/b", "..", "/abs"):
+        rd = RunDir.create(tmp_path / "out", label)
+        assert rd.path.parent == tmp_path / "out" and rd.path.name.startswith(("_", "a_b", "run"))

@@ -101,16 +101,18 @@ def _methods_help() -> str:
 
 @app.command()
 def train(
-    benchmark: str = typer.Argument("pendulum", help="A built-in name or a card file."),
-    preset: str = typer.Option("quick", help="quick | paper"),
-    seed: int = typer.Option(0),
-    method: str = typer.Option("velm", help=_methods_help()),
+    benchmark: Optional[str] = typer.Argument(None, help="A built-in name or a card file (default pendulum)."),
+    preset: Optional[str] = typer.Option(None, help="quick | paper (default quick)"),
+    seed: Optional[int] = typer.Option(None, help="Default 0."),
+    method: Optional[str] = typer.Option(None, help=_methods_help() + " (default velm)"),
     set_: list[str] = typer.Option([], "--set", help="Override a config key: --set real_episodes=30 --set sac.learning_rate=1e-4"),
     out: str = typer.Option("runs", help="Directory under which the run directory is created."),
     resume: Optional[str] = typer.Option(None, help="Continue the run in this directory from its last checkpoint."),
 ) -> None:
     """Train with verified safe exploration (or the SAC baseline) and write a run directory."""
-    from velm.train import train as run_train
+    from velm.train import TrainConfig, train as run_train
+    from velm.train.driver import check_resume, configure
+    from velm.train.rundir import RunDir
 
     overrides = {}
     for item in set_:
@@ -118,10 +120,19 @@ def train(
             _fail(VelmError(f"--set expects key=value, got {item!r}"))
         k, v = item.split("=", 1)
         overrides[k.strip()] = v.strip()
+    try:   # every key, value and argument checked before anything is shown or run
+        if resume is None:
+            configure(benchmark, preset, seed, method, overrides)
+        else:
+            rd = RunDir.open(resume)
+            check_resume(TrainConfig.from_dict(rd.read_config()["config"]),
+                         {"benchmark": benchmark, "preset": preset, "seed": seed, "method": method}, overrides, rd.path)
+    except VelmError as exc:
+        _fail(exc)
     counters = {"unsafe": 0, "episodes": 0, "epoch": 0, "phase": "start"}
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   TextColumn("{task.fields[status]}"), console=console) as progress:
-        task = progress.add_task(f"{benchmark} ({method})", total=None, status="")
+        task = progress.add_task(f"{benchmark or resume} ({method or 'saved method'})", total=None, status="")
 
         def on_event(e: dict) -> None:
             if e["kind"] == "episode":

@@ -47,6 +47,7 @@ class ShieldStats:
     interventions: int = 0
     model_outside: int = 0
     unproven_fallbacks: int = 0  # fallback actions whose sound image missed the verified boxes (rounding)
+    past_horizon: int = 0      # steps with t >= H: beyond the verified horizon, no guarantee (Lemma 1 covers t < H)
     seconds: float = 0.0       # wall time inside the shield (pi_NN included when the shield calls it)
     cpu_seconds: float = 0.0   # process CPU time of the same (robust to a loaded machine)
 
@@ -64,7 +65,7 @@ class ShieldStats:
 
     def as_dict(self) -> dict:
         return {"steps": self.steps, "interventions": self.interventions, "model_outside": self.model_outside,
-                "unproven_fallbacks": self.unproven_fallbacks,
+                "unproven_fallbacks": self.unproven_fallbacks, "past_horizon": self.past_horizon,
                 "intervention_rate": self.intervention_rate, "mean_step_us": 1e6 * self.mean_step_seconds,
                 "mean_step_cpu_us": 1e6 * self.mean_step_cpu_seconds}
 
@@ -155,6 +156,7 @@ class Shield:
         j = min(t + 1, self.H) + 1
         st = self.stats
         st.steps += 1
+        st.past_horizon += int(t >= self.H)
         if self._lands_in_a_box(s, a_nn, j, j - 1):
             st.seconds += time.perf_counter() - start[0]
             st.cpu_seconds += time.process_time() - start[1]
@@ -251,6 +253,7 @@ class Shield:
         st = self.stats
         st.unproven_fallbacks += unproven
         st.steps += B
+        st.past_horizon += int((t >= self.H).sum())
         st.interventions += int(need.sum())
         st.model_outside += int(outside.sum())
         st.seconds += time.perf_counter() - start[0]

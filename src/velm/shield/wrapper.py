@@ -4,7 +4,8 @@ shield lets through (the proposal, or the verified controller's action), reporti
 ``info`` gains, at every step: ``proposed_action`` (the proposal as given), ``shield_action`` (the action sent
 to the wrapped environment), ``intervened`` (the shield replaced the proposal), ``model_outside`` (the state was
 in no verified box: the real system left the model's F) and ``unproven_fallback`` (the played fallback's sound
-image missed the verified boxes, see :mod:`velm.shield.shield`). The wrapped environment's own ``info`` keys
+image missed the verified boxes, see :mod:`velm.shield.shield`) and ``past_horizon`` (t >= H: the verified
+horizon is over and nothing is guaranteed). The wrapped environment's own ``info`` keys
 (``action``, ``cost``, ``unsafe``) are kept.
 
 The observation must be the state the shield was verified on (true of every velm environment). The step
@@ -55,13 +56,14 @@ class ShieldedEnv(gym.Wrapper):
     def step(self, action: Any):
         self._require_reset()
         stats = self.shield.stats
-        outside, unproven = stats.model_outside, stats.unproven_fallbacks
+        outside, unproven, past = stats.model_outside, stats.unproven_fallbacks, stats.past_horizon
         proposed = np.asarray(action, dtype=float)
         played, intervened = self.shield.filter(self._state, self._t, proposed)
         obs, reward, terminated, truncated, info = self.env.step(played)
         info = {**info, "proposed_action": proposed, "shield_action": played, "intervened": bool(intervened),
                 "model_outside": stats.model_outside > outside,
-                "unproven_fallback": stats.unproven_fallbacks > unproven}
+                "unproven_fallback": stats.unproven_fallbacks > unproven,
+                "past_horizon": stats.past_horizon > past}
         self._state, self._t = np.asarray(obs, dtype=float), self._t + 1
         return obs, reward, terminated, truncated, info
 

@@ -14,6 +14,7 @@ import io
 import json
 import os
 import platform
+import re
 import secrets
 from pathlib import Path
 from typing import Any, Mapping
@@ -67,7 +68,9 @@ class RunDir:
     # ------------------------------------------------------------------ creation
     @classmethod
     def create(cls, root: str | Path, label: str) -> "RunDir":
-        """A fresh directory ``root/<label>-<time>-<random>``; concurrent runs get different names."""
+        """A fresh directory ``root/<label>-<time>-<random>``; concurrent runs get different names. The label
+        (from a card's name) is reduced to letters, digits and ``_.+-``, so that the directory stays in root."""
+        label = re.sub(r"[^A-Za-z0-9_.+-]", "_", label).lstrip(".") or "run"
         root = Path(root)
         root.mkdir(parents=True, exist_ok=True)
         stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
