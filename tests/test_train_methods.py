@@ -59,6 +59,12 @@ def test_a_new_method_is_one_class_and_one_registry_line(tmp_path, monkeypatch):
     assert again.metrics == res.metrics
     with pytest.raises(ConfigError, match="keeps its saved configuration"):
         train(resume=res.path, overrides={"real_episodes": 9})
+    with pytest.raises(ConfigError, match="holds a run with benchmark='pendulum'; it cannot be resumed as "
+                                          "benchmark='acc'"):
+        train("acc", resume=res.path)
+    with pytest.raises(ConfigError, match="method='random_only'.*method='sac'"):
+        train(resume=res.path, method="sac")
+    assert train("pendulum", resume=res.path, seed=0, plots=False).metrics == res.metrics   # agreeing is fine
 
 
 def test_a_run_killed_before_its_first_checkpoint_restarts_without_duplicate_rows(tmp_path, monkeypatch):
