@@ -136,7 +136,7 @@ def test_resume_after_sigkill(tmp_path):
 
 
 def test_early_stopping_waits_for_patience_evaluations_without_improvement():
-    from velm.train.loop import EarlyStopping
+    from velm.train.agent import EarlyStopping
 
     stop = EarlyStopping(patience=2)
     assert [stop.update(v) for v in (-50.0, -40.0, -30.0, -30.0, -20.0)] == [False] * 5
@@ -155,12 +155,76 @@ def test_config_overrides_and_errors():
     assert TrainConfig.from_dict(cfg.to_dict()) == cfg
     with pytest.raises(ConfigError, match="unknown key"):
         apply_overrides(cfg, {"sac.learnin_rate": "1"})
-    with pytest.raises(ConfigError, match="expected a float"):
+    with pytest.raises(ConfigError, match="sac.learning_rate: expected a number"):
         apply_overrides(cfg, {"sac.learning_rate": "fast"})
     with pytest.raises(ConfigError, match="unknown preset"):
         preset("pendulum", "huge")
-    with pytest.raises(ConfigError, match="method"):
+    with pytest.raises(ConfigError, match="use the benchmark argument, --preset, --method and --seed"):
         apply_overrides(cfg, {"method": "ppo"})
+    with pytest.raises(ConfigError, match="unknown method 'ppo'; methods: velm, sac"):
+        TrainConfig(method="ppo")
+
+
+def test_every_section_is_typed_and_checked_when_parsed():
+    from velm.control import DistillConfig
+    from velm.model.config import LearnConfig
+    from velm.reach.options import ReachOptions
+    from velm.train.config import CardOverrides
+
+    cfg = preset("pendulum")
+    assert isinstance(cfg.distill, DistillConfig) and isinstance(cfg.model, LearnConfig)
+    assert isinstance(cfg.card, CardOverrides) and cfg.distill.reach == ReachOptions()
+    assert cfg.distill.max_iters == 10                       # the quick preset's distillation budget
+    assert preset("cartpole").distill.directions == 10        # and the artifact's per-benchmark settings
+    new = apply_overrides(cfg, {"distill.reach.order": "5", "max_order": 6, "model.sparse.degree": "3",
+                                "model.beta": 0.1, "card.horizon": "40", "card.initial.theta": "-0.1,0.1",
+                                "distill.anchor_r": "0.1,1", "distill.directions": 6, "distill.top_b": 5})
+    assert new.distill.reach.order == 5 and new.model.sparse.degree == 3 and new.model.beta == 0.1
+    assert new.card.horizon == 40 and new.card.initial == {"theta": (-0.1, 0.1)}
+    assert new.distill.anchor_r == (0.1, 1.0) and (new.distill.directions, new.distill.top_b) == (6, 5)
+    assert TrainConfig.from_dict(json.loads(json.dumps(new.to_dict()))) == new   # config.json reads back
+    cases = {
+        "distill.max_itres": ("5", "unknown key 'distill.max_itres'; distill keys: .*max_iters.*reach.<key>"),
+        "distill.reach.ordr": ("5", "unknown key 'distill.reach.ordr'; distill.reach keys: cutoff, divergence"),
+        "model.sparse.degre": ("2", "unknown key 'model.sparse.degre'; model.sparse keys: degree"),
+        "card.horizn": ("2", "unknown key 'card.horizn'; card keys: constants.<key>, dt, horizon"),
+        "orderr": ("4", "unknown key 'orderr'; keys: .*real_episodes"),
+        "distill.max_iters": ("ten", "distill.max_iters: expected an integer, got 'ten'"),
+        "distill.model_noise": ("perhaps", "distill.model_noise: expected true/false"),
+        "distill.reach.order": ("0", "distill.reach: reach option order must be in"),
+        "model.beta": ("2", "model: beta must be in"),
+        "card.initial.theta": ("1", "card.initial.theta: expected 2 comma-separated numbers"),
+        "distill.seed": ("3", "distill.seed is set per epoch"),
+        "torch_threads": ("0", "torch_threads must be at least 1"),
+        "sac": ("1", "sac is a section: set sac.<key>"),
+        "real_episodes.x": ("1", "real_episodes is not a section"),
+    }
+    for key, (value, message) in cases.items():
+        with pytest.raises(ConfigError, match=message):
+            apply_overrides(cfg, {key: value})
+    with pytest.raises(ConfigError, match="distill.max_iters: expected an integer, got 2.5"):
+        apply_overrides(cfg, {"distill.max_iters": 2.5})       # Python values are checked too
+    with pytest.raises(ConfigError, match="unknown key 'order'"):
+        TrainConfig.from_dict({**cfg.to_dict(), "order": 4})    # saved configs are read with the same checks
+
+
+def test_a_misspelt_key_fails_before_anything_runs(tmp_path, monkeypatch):
+    from typer.testing import CliRunner
+
+    import velm.train.context as context
+    from velm.cli import app
+
+    def no_run(*args, **kwargs):
+        raise AssertionError("a run started")
+
+    monkeypatch.setattr(context, "make", no_run)
+    with pytest.raises(ConfigError, match="max_iters"):
+        train("pendulum", out=tmp_path, **{"distill.max_itres": 5})
+    res = CliRunner().invoke(app, ["train", "pendulum", "--out", str(tmp_path), "--set", "distill.max_itres=5"])
+    assert res.exit_code == 2 and "unknown key 'distill.max_itres'" in res.output and "max_iters" in res.output
+    res = CliRunner().invoke(app, ["train", "pendulum", "--out", str(tmp_path), "--set", "seed=3"])
+    assert res.exit_code == 2 and "--seed" in res.output
+    assert not any(tmp_path.iterdir())                        # no run directory was created
 
 
 def test_diverging_sac_baseline_stops_with_a_reason_and_keeps_its_episodes(tmp_path, monkeypatch):
@@ -183,3 +247,65 @@ def test_diverging_sac_baseline_stops_with_a_reason_and_keeps_its_episodes(tmp_p
     assert json.loads((res.path / "summary.json").read_text())["stop_reason"] == res.summary["stop_reason"]
     events = [json.loads(line)["event"] for line in (res.path / "events.jsonl").read_text().splitlines()]
     assert "sac_diverged" in events and events[-1] == "finished"
+
+
+def test_a_crash_between_shielded_episodes_loses_and_repeats_nothing(tmp_path, monkeypatch):
+    """Every shielded episode is committed with the checkpoint: a run that dies after the first shielded
+    episode of epoch 1 resumes with the second one, and ends with the uninterrupted run's metrics."""
+    import velm.train.context as context
+
+    small = {**TINY, "real_episodes": 6, "max_epochs": 1}
+    whole = train("pendulum", "quick", seed=2, out=tmp_path / "whole", plots=False, **small)
+    shielded = [m for m in whole.metrics if m["phase"] == "shielded"]
+    if len(shielded) < 2:
+        pytest.skip("epoch 1 did not verify with this seed: nothing to interrupt")
+    real_record = context.RunContext.record_episode
+    calls = {"n": 0}
+
+    def crash_on_sixth(self, ep, phase):
+        calls["n"] += 1
+        if calls["n"] == 6:
+            raise KeyboardInterrupt("killed")
+        real_record(self, ep, phase)
+
+    monkeypatch.setattr(context.RunContext, "record_episode", crash_on_sixth)
+    with pytest.raises(KeyboardInterrupt):
+        train("pendulum", "quick", seed=2, out=tmp_path / "cut", plots=False, **small)
+    monkeypatch.setattr(context.RunContext, "record_episode", real_record)
+    run_dir = next((tmp_path / "cut").iterdir())
+    state = json.loads((run_dir / "checkpoint" / "state.json").read_text())
+    assert state["episodes_done"] == 5 and state["exploring"]
+    resumed = train(resume=run_dir, plots=False)
+    assert resumed.metrics == whole.metrics
+    timing = ("model_seconds", "network_seconds", "shield_seconds")
+    strip = lambda rows: [{k: v for k, v in r.items() if k not in timing} for r in rows]  # noqa: E731
+    assert strip(resumed.epochs) == strip(whole.epochs)
+    events = [json.loads(x) for x in (run_dir / "events.jsonl").read_text().splitlines()]
+    assert [e["dropped_metrics_rows"] for e in events if e["event"] == "resume"] == [0]
+    assert sum(1 for e in events if e["event"] == "model_learned") == 1   # steps 1-3 were not redone
+
+
+def test_a_crash_during_sac_training_resumes_to_the_uninterrupted_run(tmp_path, monkeypatch):
+    """Killed while SAC trains in epoch 2 (the agent is in the checkpoint of epoch 1): the resumed run redoes
+    epoch 2 and ends with the same rows as the run that was never interrupted (every generator is restored)."""
+    import velm.train.methods.velm as velm_method
+
+    small = {**TINY, "real_episodes": 8, "episodes_per_epoch": 2, "max_epochs": 2}
+    whole = train("pendulum", "quick", seed=0, out=tmp_path / "whole", plots=False, **small)
+    if len(whole.epochs) < 3:
+        pytest.skip("the run ended before epoch 2")
+    real_train = velm_method.train_on_model
+
+    def crash_in_epoch_2(ctx, model, steps):
+        if ctx.state.epoch == 2:
+            real_train(ctx, model, steps // 2)        # part of the training happens, then the process dies
+            raise KeyboardInterrupt("killed")
+        return real_train(ctx, model, steps)
+
+    monkeypatch.setattr(velm_method, "train_on_model", crash_in_epoch_2)
+    with pytest.raises(KeyboardInterrupt):
+        train("pendulum", "quick", seed=0, out=tmp_path / "cut", plots=False, **small)
+    monkeypatch.setattr(velm_method, "train_on_model", real_train)
+    run_dir = next((tmp_path / "cut").iterdir())
+    resumed = train(resume=run_dir, plots=False)
+    assert resumed.metrics == whole.metrics

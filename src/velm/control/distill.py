@@ -26,7 +26,7 @@ from __future__ import annotations
 import json
 import logging
 import time
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -34,10 +34,12 @@ import numpy as np
 
 from velm.control.anchors import blend, box_proxy, lqr_anchors
 from velm.control.coords import Coordinates, closed_loop_matrix, identity_coordinates, modal_coordinates
-from velm.control.inductive import InductiveSets, box_losses, check_inductive, inductive_sweep, reach_options
+from velm import configtree
+from velm.control.inductive import InductiveSets, box_losses, check_inductive, inductive_sweep
 from velm.control.linear import TimeVaryingLinear
 from velm.control.policy import as_batch_policy, rollout
-from velm.errors import ConfigError
+from velm.errors import ConfigError, VerificationFailed
+from velm.reach.options import ReachOptions
 
 __all__ = ["DistillConfig", "VerifiedController", "SynthesisFailure", "approximate", "approximate_card",
            "ridge_init"]
@@ -59,9 +61,7 @@ class DistillConfig:
     ridge: float = 1e-6            # ridge weight of the least-squares initialisation
     ls_jitter: float = 0.5         # LS data: rollout states jittered by this fraction of the state spread
     ls_copies: int = 4             # jittered copies of each rollout state (0: plain rollout states)
-    order: int = 4                 # Taylor-model order
-    cutoff: float = 1e-10
-    remainder_queue: int = 100
+    reach: ReachOptions = field(default_factory=ReachOptions)   # Taylor-model order, cutoff, queue, ...
     max_iters: int = 100           # cap on random-search iterations
     max_seconds: float = 120.0     # cap on wall time
     patience: int = 1              # stop after this many iterations without improving the best verified L_S
@@ -75,9 +75,9 @@ class DistillConfig:
     # safe anchors (velm addition, see docs/shield.md): LQR controllers of the learned model and blends with
     # theta_LS as alternative starting points of the search
     anchors: bool = True
-    anchor_r: tuple = (0.01, 0.1, 0.316, 1.0, 10.0)   # R = r I
-    anchor_damping: tuple = (1.0, 10.0)               # Q weight of the actuated states (velocities)
-    blend_ws: tuple = (0.25, 0.5, 0.75, 1.0)          # theta_w = (1 - w) theta_LS + w theta_anchor
+    anchor_r: tuple[float, ...] = (0.01, 0.1, 0.316, 1.0, 10.0)   # R = r I
+    anchor_damping: tuple[float, ...] = (1.0, 10.0)   # Q weight of the actuated states (velocities)
+    blend_ws: tuple[float, ...] = (0.25, 0.5, 0.75, 1.0)  # theta_w = (1 - w) theta_LS + w theta_anchor
     anchor_checks: int = 8                            # candidates checked on inductive boxes (early exit)
     refine_verified_ls: bool = False                  # run the search even when theta_LS itself verifies
 
@@ -98,20 +98,18 @@ class DistillConfig:
             raise ConfigError(f"coordinates must be 'modal' or 'identity', got {self.coordinates!r}")
         if self.search_sets not in ("flowpipe", "inductive", "auto"):
             raise ConfigError(f"search_sets must be 'flowpipe', 'inductive' or 'auto', got {self.search_sets!r}")
+        if not isinstance(self.reach, ReachOptions):
+            raise ConfigError(f"reach must be a velm.reach.options.ReachOptions, got {type(self.reach).__name__}")
 
     @classmethod
     def for_benchmark(cls, name: str, **overrides: Any) -> "DistillConfig":
-        """The artifact's per-benchmark settings (cartpole family: more directions), then ``overrides``."""
-        preset = dict(_PRESETS.get(name, {}))
-        known = {f.name for f in fields(cls)}
-        bad = set(overrides) - known
-        if bad:
-            raise ConfigError(f"unknown distillation option(s) {sorted(bad)}; known: {sorted(known)}")
-        preset.update(overrides)
-        return cls(**preset)
+        """The artifact's per-benchmark settings (cartpole family: more directions), then ``overrides``
+        (field names; dotted names such as ``reach.order`` through ``**{"reach.order": 5}``)."""
+        return configtree.override(cls(**_PRESETS.get(name, {})), overrides, "distill")
 
     def reach_kwargs(self, state_clip: Any = None) -> dict:
-        return reach_options(self.order, self.cutoff, self.remainder_queue, state_clip)
+        """The keyword arguments of every ``velm.reach`` call of the distillation."""
+        return {**asdict(self.reach), "state_clip": state_clip}
 
 
 _PRESETS: dict[str, dict] = {
@@ -138,6 +136,10 @@ class VerifiedController:
     coords: Coordinates | None = None           # the boxes are in z = T s (None: in s)
     controller_z: TimeVaryingLinear | None = None  # the verified gains acting on z (K T^-1)
     start: dict = field(default_factory=dict)   # how the search was initialised (anchors, candidates, choice)
+    reach: ReachOptions = field(default_factory=ReachOptions)   # the reachability options it was verified with
+    #: False for a controller read from a file: nothing about it is known to hold for the model it is used with
+    #: until :meth:`recheck` has checked it (the shield refuses it before that)
+    checked: bool = True
 
     verified = True
 
@@ -163,7 +165,33 @@ class VerifiedController:
                 "controller_z": self.controller_z.to_dict(), "coordinates": self.coords.to_dict(),
                 "boxes": self.boxes.tolist(), "box_loss": self.box_loss.tolist(),
                 "imitation_loss": self.imitation_loss, "history": self.history, "seconds": self.seconds,
-                "reach_calls": self.reach_calls, "iterations": self.iterations, "start": self.start}
+                "reach_calls": self.reach_calls, "iterations": self.iterations, "start": self.start,
+                "reach": asdict(self.reach)}
+
+    def recheck(self, model, spec, *, state_clip: tuple[np.ndarray, np.ndarray] | None = None
+                ) -> "VerifiedController":
+        """This controller checked afresh against ``model`` and the formula ``spec``: its boxes must be
+        inductive for the model (one batched ``check_inductive`` call with the options it was verified with) and
+        boxes 1..H must have a sound formula loss of 0 (recomputed, not read). Returns a checked copy with the
+        recomputed losses; raises VerificationFailed naming what failed."""
+        c, cz = self.controller, self.controller_z
+        if not (np.array_equal(self.coords.gains(c.K), cz.K) and np.array_equal(c.b, cz.b)
+                and np.array_equal(c.low, cz.low) and np.array_equal(c.high, cz.high)):
+            raise VerificationFailed("the controller and its gains in the shield's coordinates disagree: "
+                                     "the file was changed after it was verified")
+        if model.n_state != c.n_state or model.n_action != len(c.low):
+            raise VerificationFailed(f"a controller for {c.n_state} states and {len(c.low)} actions cannot shield "
+                                     f"a model with {model.n_state} states and {model.n_action} actions")
+        options = {**asdict(self.reach), "state_clip": state_clip}
+        ok, bad = check_inductive(model, cz, self.boxes, options, self.coords)
+        if not ok:
+            raise VerificationFailed(f"the boxes are not inductive for this model at step(s) {bad.tolist()[:10]}: "
+                                     "the controller was verified for another model, or the file was changed")
+        loss = box_losses(spec, self.s_boxes)
+        if np.any(loss[1:] > 0):
+            unsafe = (np.flatnonzero(loss[1:] > 0) + 1).tolist()
+            raise VerificationFailed(f"boxes {unsafe[:10]} are not inside the safe set of this formula")
+        return replace(self, box_loss=loss, checked=True)
 
     def save(self, path: str | Path) -> None:
         """Write controller, boxes and statistics as one JSON file (round-trip precision)."""
@@ -171,17 +199,24 @@ class VerifiedController:
 
     @classmethod
     def load(cls, path: str | Path) -> "VerifiedController":
+        """Read a controller written by :meth:`save`. It comes back unchecked: a Shield accepts it only after
+        :meth:`recheck` against the model it is used with (``Shield(..., spec=...)`` does that)."""
         try:
             d = json.loads(Path(path).read_text())
         except json.JSONDecodeError as exc:
             raise ConfigError(f"{path}: not valid JSON: {exc}") from exc
-        if d.get("format") != "velm.VerifiedController/1":
+        if not isinstance(d, dict) or d.get("format") != "velm.VerifiedController/1":
             raise ConfigError(f"{path}: not a velm verified-controller file")
-        return cls(TimeVaryingLinear.from_dict(d["controller"]), np.array(d["boxes"], float),
-                   np.array(d["box_loss"], float), float(d["imitation_loss"]), list(d["history"]),
-                   float(d["seconds"]), int(d["reach_calls"]), int(d["iterations"]), None,
-                   Coordinates.from_dict(d["coordinates"]), TimeVaryingLinear.from_dict(d["controller_z"]),
-                   dict(d.get("start", {})))
+        try:
+            return cls(TimeVaryingLinear.from_dict(d["controller"]), np.array(d["boxes"], float),
+                       np.array(d["box_loss"], float), float(d["imitation_loss"]), list(d["history"]),
+                       float(d["seconds"]), int(d["reach_calls"]), int(d["iterations"]), None,
+                       Coordinates.from_dict(d["coordinates"]), TimeVaryingLinear.from_dict(d["controller_z"]),
+                       dict(d.get("start", {})), configtree.build(ReachOptions, d.get("reach", {}), "reach"),
+                       checked=False)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ConfigError(f"{path}: a verified-controller file with a missing or malformed field: {exc!r}") \
+                from exc
 
 
 @dataclass
@@ -204,6 +239,28 @@ class SynthesisFailure:
 
 
 # ---------------------------------------------------------------------------------------------- pieces
+
+@dataclass
+class Candidate:
+    """A controller of the search that passed the inductive-box check (the search keeps the one with the
+    lowest imitation loss)."""
+
+    K: np.ndarray                   # (H, m, n) gains acting on s
+    b: np.ndarray                   # (H, m)
+    imitation: float                # L_S
+    boxes: np.ndarray               # (H+1, n, 2) inductive boxes, in the coordinates ``coords``
+    step_loss: np.ndarray           # (H+1,) sound formula loss of each box
+    coords: Coordinates
+    flow: np.ndarray | None         # (H+1, n, 2) flowpipe boxes (None: the flowpipe was not computed)
+    flow_loss: float | None         # the flowpipe's loss (None: not computed)
+
+    @classmethod
+    def of(cls, K: np.ndarray, b: np.ndarray, i: int, imitation: float, sets: InductiveSets, coords: Coordinates,
+           flow: np.ndarray | None, flow_loss: float | None) -> "Candidate":
+        """Candidate ``i`` of the batch K (P, H, m, n), b (P, H, m); its boxes are the first of ``sets``."""
+        return cls(K[i].copy(), b[i].copy(), imitation, sets.boxes[0].copy(), sets.step_loss[0].copy(), coords,
+                   flow, flow_loss)
+
 
 def ridge_init(states: np.ndarray, actions: np.ndarray, ridge: float) -> tuple[np.ndarray, np.ndarray]:
     """Per-step ridge regression a = K_t s + b_t: states (H(+1), R, n), actions (H, R, m) -> K (H,m,n), b (H,m).
@@ -353,7 +410,7 @@ class _Problem:
                 break
         return best
 
-    def anchored_start(self, theta_ls: np.ndarray, t_start: float) -> tuple[np.ndarray, dict | None, dict]:
+    def anchored_start(self, theta_ls: np.ndarray, t_start: float) -> tuple[np.ndarray, Candidate | None, dict]:
         """Safe anchors and blends (docs/shield.md): returns the start theta, a verified candidate (or None)
         and statistics. All blends are evaluated in ONE flowpipe call and one batched imitation rollout; then
         the first ``anchor_checks`` candidates of two rankings taken in turn (flowpipe-safe ones by imitation
@@ -372,9 +429,8 @@ class _Problem:
             if float(sets.loss[0]) == 0.0:
                 self.coords = coords
                 LS = self.imitation(K, b)
-                return theta_ls, {"K": K[0].copy(), "b": b[0].copy(), "imitation": float(LS[0]),
-                                  "boxes": sets.boxes[0].copy(), "step_loss": sets.step_loss[0].copy(),
-                                  "flow": np.asarray(res.boxes)[0], "coords": coords, "flow_loss": 0.0}, stats
+                return theta_ls, Candidate.of(K, b, 0, float(LS[0]), sets, coords, np.asarray(res.boxes)[0],
+                                              0.0), stats
         points = [self.init_box.mean(axis=1)]
         if np.all(np.isfinite(self.pi_final)) and bool(np.all(self.spec.holds(self.pi_final[None]))):
             points.append(self.pi_final)
@@ -424,9 +480,7 @@ class _Problem:
             a, w = labels[i]
             stats["start"] = "least squares" if a < 0 else f"blend w={w:g} with LQR {infos[a]}"
             self.coords = coords
-            verified = {"K": K[i].copy(), "b": b[i].copy(), "imitation": float(LS[i]),
-                        "boxes": sets.boxes[0].copy(), "step_loss": sets.step_loss[0].copy(),
-                        "flow": np.asarray(res.boxes)[i], "coords": coords, "flow_loss": float(FL[i])}
+            verified = Candidate.of(K, b, i, float(LS[i]), sets, coords, np.asarray(res.boxes)[i], float(FL[i]))
             log.info("anchored start: %s (imitation %.4g, %d of %d candidates checked)", stats["start"],
                      LS[i], stats["checked"], len(cands))
             return cands[i].copy(), verified, stats
@@ -488,7 +542,7 @@ def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any,
 
     K0, b0 = prob.ls_init()
     theta = _pack(K0, b0)
-    best: dict | None = None          # best verified candidate (lowest L_S)
+    best: Candidate | None = None     # best verified candidate (lowest L_S)
     stale = 0                          # iterations since the best verified L_S last improved
     start_stats: dict = {}
     if cfg.anchors:
@@ -497,7 +551,7 @@ def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any,
             stale = -1                 # the search still takes at least one step from a verified start
     lam = cfg.lambda0
     mode = "inductive" if cfg.search_sets == "inductive" else "flowpipe"
-    if best is not None and best["flow_loss"] > 0.0 and cfg.search_sets == "auto":
+    if best is not None and best.flow_loss is not None and best.flow_loss > 0.0 and cfg.search_sets == "auto":
         mode = "inductive"             # verified on its boxes but not on the flowpipe: search on the boxes
     history: list[dict] = []
     last_safety = np.inf
@@ -511,7 +565,7 @@ def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any,
         search_iters = 0
         stop_reason = "least-squares start verified"
         last_safety = 0.0
-        history.append({"iter": 0, "imitation": best["imitation"], "safety": 0.0, "lambda": lam, "mode": mode,
+        history.append({"iter": 0, "imitation": best.imitation, "safety": 0.0, "lambda": lam, "mode": mode,
                         "seconds": time.perf_counter() - t_start})
 
     for it in range(search_iters):
@@ -527,7 +581,7 @@ def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any,
             LD = np.asarray(res.loss, dtype=float).copy()
             flow_boxes = np.asarray(res.boxes)[0]
             # a flowpipe-safe centre is checked on its inductive boxes, unless it cannot beat the best one
-            if LD[0] == 0.0 and (best is None or LS[0] < best["imitation"]):
+            if LD[0] == 0.0 and (best is None or LS[0] < best.imitation):
                 sets = prob.sweep(K[:1], b[:1])
                 centre_loss = float(sets.loss[0])
                 if centre_loss > 0.0:
@@ -550,11 +604,10 @@ def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any,
 
         improved = False
         if LD[0] == 0.0 and centre_sets is not None and centre_sets.loss[0] == 0.0:
-            if best is None or LS[0] < best["imitation"]:
-                improved = best is None or best["imitation"] - LS[0] > cfg.rtol * best["imitation"] + cfg.atol
-                best = {"K": K[0].copy(), "b": b[0].copy(), "imitation": float(LS[0]),
-                        "boxes": centre_sets.boxes[0].copy(), "step_loss": centre_sets.step_loss[0].copy(),
-                        "flow": flow_boxes, "coords": prob.coords}
+            if best is None or LS[0] < best.imitation:
+                improved = best is None or best.imitation - LS[0] > cfg.rtol * best.imitation + cfg.atol
+                best = Candidate.of(K, b, 0, float(LS[0]), centre_sets, prob.coords, flow_boxes,
+                                    0.0 if flow_boxes is not None else None)
         if best is not None:
             stale = 0 if improved else stale + 1
             if stale >= cfg.patience:
@@ -586,10 +639,10 @@ def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any,
         return SynthesisFailure(reason, TimeVaryingLinear(K, b, low, high), last_safety, history, seconds,
                                 prob.reach_calls, iterations, start_stats)
 
-    ctrl = TimeVaryingLinear(best["K"], best["b"], low, high)
-    coords = best["coords"]
-    ctrl_z = TimeVaryingLinear(coords.gains(best["K"]), best["b"], low, high)
-    boxes = best["boxes"]
+    ctrl = TimeVaryingLinear(best.K, best.b, low, high)
+    coords = best.coords
+    ctrl_z = TimeVaryingLinear(coords.gains(best.K), best.b, low, high)
+    boxes = best.boxes
     ok, bad = check_inductive(model, ctrl_z, boxes, prob.reach_kw, coords)
     prob.reach_calls += 1
     bl = box_losses(spec, coords.to_s(boxes))
@@ -600,9 +653,9 @@ def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any,
         return SynthesisFailure(reason, ctrl, float(np.max(bl[1:])), history, seconds, prob.reach_calls, iterations,
                                 start_stats)
     log.info("verified after %d iteration(s), %.2f s, %d reach calls, L_S=%.4g", iterations, seconds,
-             prob.reach_calls, best["imitation"])
-    return VerifiedController(ctrl, boxes, bl, best["imitation"], history, seconds, prob.reach_calls, iterations,
-                              best["flow"], coords, ctrl_z, start_stats)
+             prob.reach_calls, best.imitation)
+    return VerifiedController(ctrl, boxes, bl, best.imitation, history, seconds, prob.reach_calls, iterations,
+                              best.flow, coords, ctrl_z, start_stats, cfg.reach)
 
 
 def approximate_card(card, model, policy: Any, *, config: DistillConfig | None = None,

@@ -8,16 +8,16 @@ from pathlib import Path
 from typing import Any, Mapping
 
 
-from velm.benchmarks import resolve_card
 from velm.datafile import existing_file, parse_data, read_text_file
 from velm.errors import ConfigError, VelmError
-from velm.train.config import PRESETS, apply_overrides, preset
+from velm.train.methods import names as method_names
+from velm.train.config import PRESETS, apply_overrides, preset, resolve_run_card
 
 __all__ = ["Grid", "Cell", "load_grid", "grid_from_dict", "check_workers"]
 
 _FIELDS = {"name", "benchmarks", "seeds", "methods", "preset", "overrides", "per_benchmark", "per_method",
            "backend", "workers", "ray_address", "retries"}
-METHODS = ("velm", "sac")
+METHODS = method_names()
 #: grid names become directory names: letters, digits, '_', '-' and '.' (not first), at most 64 characters
 _GRID_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}\Z")
 #: the most workers, retries, seeds and benchmarks a grid may ask for
@@ -163,9 +163,9 @@ def grid_from_dict(raw: Mapping[str, Any]) -> Grid:
     ids = set()
     for cell in grid.cells():
         try:
-            resolve_card(cell.benchmark)
-            apply_overrides(preset(cell.benchmark, cell.preset, method=cell.method, seed=cell.seed),
-                            {k: (str(v) if not isinstance(v, str) else v) for k, v in cell.overrides.items()})
+            cfg = apply_overrides(preset(cell.benchmark, cell.preset, method=cell.method, seed=cell.seed),
+                                  cell.overrides)
+            resolve_run_card(cfg)   # the card overrides are checked against the card itself
         except VelmError as exc:
             raise ConfigError(f"grid cell {cell.id}: {exc}") from exc
         if cell.id in ids:

@@ -8,6 +8,7 @@ a cell killed half-way continues from its own last checkpoint.
 
 from __future__ import annotations
 
+import enum
 import json
 import logging
 import os
@@ -21,18 +22,30 @@ from typing import Any, Callable
 
 from velm.errors import ConfigError
 from velm.experiments.grid import Cell, Grid, check_workers, grid_from_dict, load_grid
+from velm.train.lock import DirectoryLock
 
-__all__ = ["run", "CellOutcome", "ExperimentResult", "cell_finished"]
+__all__ = ["run", "CellStatus", "CellOutcome", "ExperimentResult", "cell_finished"]
 
 log = logging.getLogger(__name__)
 
 ProgressFn = Callable[[dict], None]
 
 
+class CellStatus(str, enum.Enum):
+    """How a cell of a grid ended in this driver session (the ``status`` of status.json)."""
+
+    FINISHED = "finished"
+    FAILED = "failed"
+    SKIPPED = "skipped (already finished)"
+
+    def __str__(self) -> str:
+        return self.value
+
+
 @dataclass
 class CellOutcome:
     id: str
-    status: str          # "finished", "failed", "skipped (already finished)"
+    status: CellStatus
     attempts: int
     seconds: float
     error: str = ""
@@ -47,7 +60,7 @@ class ExperimentResult:
 
     @property
     def failed(self) -> list[CellOutcome]:
-        return [o for o in self.outcomes if o.status == "failed"]
+        return [o for o in self.outcomes if o.status is CellStatus.FAILED]
 
 
 def cell_finished(cell_dir: Path) -> bool:
@@ -71,7 +84,7 @@ def _run_cell(cell_dict: dict, cell_dir: str) -> dict:
         shutil.rmtree(d)  # killed before its config was written: nothing of value inside
     try:
         train(cell_dict["benchmark"], cell_dict["preset"], cell_dict["seed"], method=cell_dict["method"],
-              run_dir=d, **{**cell_dict["overrides"], "torch_threads": 1})
+              run_dir=d, overrides={**cell_dict["overrides"], "torch_threads": 1})
         return {"ok": True, "seconds": time.perf_counter() - t0, "error": ""}
     except Exception as exc:  # a failed cell is reported, never allowed to take the grid down
         return {"ok": False, "seconds": time.perf_counter() - t0,
@@ -91,7 +104,8 @@ def _write_status(path: Path, outcomes: dict[str, CellOutcome], earlier: dict[st
     records = {}
     for k, v in outcomes.items():
         old = earlier.get(k)
-        records[k] = old if v.status.startswith("skipped") and old and old.get("status") == "finished" else asdict(v)
+        keep = v.status is CellStatus.SKIPPED and old and old.get("status") == CellStatus.FINISHED.value
+        records[k] = old if keep else {**asdict(v), "status": v.status.value}
     tmp = path / ".status.json.tmp"
     tmp.write_text(json.dumps(records, indent=2))
     os.replace(tmp, path / "status.json")
@@ -166,7 +180,8 @@ def run(grid: Grid | str | Path | dict, out: str | Path = "experiments", *, back
         workers: int | None = None, progress: ProgressFn | None = None) -> ExperimentResult:
     """Run every unfinished cell of ``grid`` into ``out/<grid name>`` and return the outcomes.
 
-    Running the same grid into the same directory again resumes it: finished cells are skipped.
+    Running the same grid into the same directory again resumes it: finished cells are skipped. The
+    experiment directory is locked while the grid runs: a second driver on it gets a ConfigError.
     """
     if isinstance(grid, (str, Path)):
         grid = load_grid(grid)
@@ -176,6 +191,11 @@ def run(grid: Grid | str | Path | dict, out: str | Path = "experiments", *, back
     workers = check_workers(workers) or grid.workers or max(1, os.cpu_count() or 1)
     root = Path(out) / grid.name
     (root / "cells").mkdir(parents=True, exist_ok=True)
+    with DirectoryLock(root, "experiment directory"):
+        return _run_grid(grid, root, backend, workers, progress)
+
+
+def _run_grid(grid: Grid, root: Path, backend: str, workers: int, progress: ProgressFn | None) -> ExperimentResult:
     saved = root / "grid.json"
     if saved.exists():
         old = json.loads(saved.read_text())
@@ -191,7 +211,7 @@ def run(grid: Grid | str | Path | dict, out: str | Path = "experiments", *, back
     for cell in grid.cells():
         d = root / "cells" / cell.id
         if cell_finished(d):
-            outcomes[cell.id] = CellOutcome(cell.id, "skipped (already finished)", 0, 0.0)
+            outcomes[cell.id] = CellOutcome(cell.id, CellStatus.SKIPPED, 0, 0.0)
         else:
             jobs.append((cell, d))
     total = len(grid.cells())
@@ -210,14 +230,14 @@ def run(grid: Grid | str | Path | dict, out: str | Path = "experiments", *, back
         if out["ok"]:
             counts["done"] += 1
             cell_seconds.append(out["seconds"])
-            outcomes[cell.id] = CellOutcome(cell.id, "finished", attempts[cell.id], out["seconds"])
+            outcomes[cell.id] = CellOutcome(cell.id, CellStatus.FINISHED, attempts[cell.id], out["seconds"])
             retry = False
         elif attempts[cell.id] <= grid.retries:
             log.warning("cell %s failed (attempt %d), retrying: %s", cell.id, attempts[cell.id], out["error"])
             retry = True
         else:
             counts["failed"] += 1
-            outcomes[cell.id] = CellOutcome(cell.id, "failed", attempts[cell.id], out["seconds"], out["error"])
+            outcomes[cell.id] = CellOutcome(cell.id, CellStatus.FAILED, attempts[cell.id], out["seconds"], out["error"])
             retry = False
         _write_status(root, outcomes, earlier)
         left = total - counts["done"] - counts["failed"]
