@@ -21,7 +21,7 @@ import velm
 #: low -> high; packages on one level may import each other as long as the package graph has no cycle
 LAYERS: list[tuple[str, ...]] = [
     ("errors",),
-    ("rounding", "datafile"),
+    ("rounding", "datafile", "configtree"),
     ("expr", "interval"),
     ("spec",),
     ("reach",),

@@ -73,6 +73,10 @@ def test_end_to_end_tiny_run(tmp_path):
         assert not shielded
     for m in shielded:
         assert int(m["unsafe_steps"]) == 0  # Lemma 1 on the real (deterministic) pendulum
+    for e in {int(m["epoch"]) for m in shielded}:  # one verified-set plot per shielded epoch
+        assert (d / "plots" / f"boxes_epoch_{e}.png").is_file()
+    if shielded:
+        assert (d / "plots" / "boxes.png").is_file()
         assert m["interventions"] != ""  # counted, possibly zero
     for e in epochs[1:]:
         assert float(e["model_seconds"]) >= 0 and float(e["network_seconds"]) > 0

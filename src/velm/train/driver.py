@@ -113,7 +113,7 @@ def _run(cfg: TrainConfig, card: Any, rd: RunDir, progress: ProgressFn | None, p
         from velm.train.plots import plot_run
 
         try:
-            plot_run(rd, run)
+            plot_run(rd, ctx.cfg, ctx.card)
         except Exception as exc:  # a plot must never lose the results of a finished run
             log.warning("plotting failed: %s", exc)
             rd.event("plot_failed", error=str(exc))

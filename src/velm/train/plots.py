@@ -278,18 +278,16 @@ def plot_run_dir(path: str | Path, epoch: int | None = None) -> list[Path]:
     return [plot_epoch(path, card, e) for e in epochs]
 
 
-def plot_run(rd, run: Any) -> list[Path]:
+def plot_run(rd, cfg: Any, card: Any) -> list[Path]:
     """All plots of a finished run into ``<run>/plots``: the curves, one verified-set plot per epoch
     (``boxes_epoch_<e>.png``) and the last of them again as ``boxes.png``."""
-    cfg = run.cfg
     out = []
     metrics = rd.rows("metrics.csv")
     if metrics:
-        out.append(plot_curves(metrics, rd.path / "plots" / "curves.png",
-                               f"{run.card.name} — {cfg.method}, seed {cfg.seed}"))
+        out.append(plot_curves(metrics, rd.path / "plots" / "curves.png", f"{card.name} — {cfg.method}, seed {cfg.seed}"))
     epochs = _epoch_files(rd.path)
     for e, _, _ in epochs:
-        out.append(plot_epoch(rd.path, run.card, e))
+        out.append(plot_epoch(rd.path, card, e))
     if epochs:
         import shutil
 
