@@ -313,3 +313,22 @@ def test_a_crash_during_sac_training_resumes_to_the_uninterrupted_run(tmp_path, 
     run_dir = next((tmp_path / "cut").iterdir())
     resumed = train(resume=run_dir, plots=False)
     assert resumed.metrics == whole.metrics
+
+
+def test_tensorboard_logs_the_safety_scalars_next_to_sacs(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    result = train("pendulum", "quick", seed=0, out=tmp_path / "runs", plots=False,
+                   overrides={**TINY, "tensorboard": str(tmp_path / "tb")})
+    files = list((tmp_path / "tb" / result.path.name).glob("events.out.tfevents.*"))
+    assert len(files) == 1
+    acc = EventAccumulator(str(files[0]))
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    assert {"real/return", "safety/unsafe_steps", "safety/cumulative_unsafe_steps", "safety/interventions",
+            "model/eps_max", "verify/theorem1_bound", "verify/verified"} <= tags
+    assert any(t.startswith("train/") for t in tags), tags  # SB3's own (losses, entropy coefficient)
+    metrics = _rows(result.path, "metrics.csv")
+    returns = [e.value for e in acc.Scalars("real/return")]
+    assert returns == pytest.approx([float(m["return"]) for m in metrics], rel=1e-6)
+    assert result.summary["theorem1_bound"] is not None and 0.0 <= result.summary["theorem1_bound"] <= 1.0

@@ -108,6 +108,8 @@ def train(
     set_: list[str] = typer.Option([], "--set", help="Override a config key: --set real_episodes=30 --set sac.learning_rate=1e-4"),
     out: str = typer.Option("runs", help="Directory under which the run directory is created."),
     resume: Optional[str] = typer.Option(None, help="Continue the run in this directory from its last checkpoint."),
+    tensorboard: Optional[str] = typer.Option(None, help="Log SB3's and the safety scalars for TensorBoard under "
+                                              "this directory (same as --set tensorboard=DIR)."),
 ) -> None:
     """Train with verified safe exploration (or the SAC baseline) and write a run directory."""
     from velm.train import TrainConfig, train as run_train
@@ -120,6 +122,8 @@ def train(
             _fail(VelmError(f"--set expects key=value, got {item!r}"))
         k, v = item.split("=", 1)
         overrides[k.strip()] = v.strip()
+    if tensorboard is not None:
+        overrides["tensorboard"] = tensorboard
     try:   # every key, value and argument checked before anything is shown or run
         if resume is None:
             configure(benchmark, preset, seed, method, overrides)
@@ -163,6 +167,9 @@ def train(
         ("final return (mean of the last epoch's real episodes)", s["final_return"]),
         ("shield intervention rate", s["intervention_rate"] if s["intervention_rate"] is not None else "n/a"),
         ("real transitions outside the model's F", s["model_outside"]),
+        ("Theorem 1: P(episode safe) >= (1 - delta_M)^H, last model",
+         f"{s['theorem1_bound']:.4g} (delta_M {s['delta_model']:.3g})" if s.get("theorem1_bound") is not None
+         else "n/a"),
         ("epochs verified / failed", f"{s['verified_epochs']} / {s['failed_epochs']}"),
         ("seconds: model / network / shield",
          f"{s['model_seconds']:.1f} / {s['network_seconds']:.1f} / {s['shield_seconds']:.1f}"),

@@ -43,8 +43,13 @@ def _sac_kwargs(ctx) -> dict:
 
 
 def _attach_logger(ctx, agent) -> None:
-    """SB3 logs into the run directory (one folder per process session), never into a temporary folder."""
+    """SB3 logs into the run directory (one folder per process session), never into a temporary folder; with
+    TensorBoard on (``cfg.tensorboard``) into the run's TensorBoard folder, next to the safety scalars."""
     from stable_baselines3.common.logger import configure
+
+    if ctx.tb is not None:
+        ctx.tb.attach(agent)
+        return
 
     k = 0
     while (ctx.rd.path / "sac_log" / f"session_{k}").exists():

@@ -100,6 +100,7 @@ class TrainConfig:
     model: LearnConfig = field(default_factory=LearnConfig)
     card: CardOverrides = field(default_factory=CardOverrides)
     torch_threads: int = 1
+    tensorboard: str = ""                #: a directory: SB3 + safety scalars logged under DIR/<run name> ("" = off)
 
     def __post_init__(self) -> None:
         if self.seed < 0:

@@ -4,6 +4,7 @@ the two ways results leave a run (one metrics row per real episode, one epochs r
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
@@ -48,6 +49,11 @@ class RunContext:
         self.data = Transitions.empty(card.n_state, card.n_action)
         self.rng = _seed_everything(cfg.seed, cfg.torch_threads)
         self.agent: Any = None          # the stable-baselines3 agent, once a method created one
+        self.tb = None                  # the TensorBoard/SB3-format logger (cfg.tensorboard), see velm.train.tblog
+        if cfg.tensorboard:
+            from velm.train.tblog import RunLogger
+
+            self.tb = RunLogger(Path(cfg.tensorboard) / rd.path.name, ["tensorboard", "csv"])
 
     @property
     def budget_left(self) -> int:
@@ -68,11 +74,22 @@ class RunContext:
                "model_outside": ep.model_outside, "seed": episode_seed(self.cfg, st.episodes_done)}
         self.rd.append_metrics(row)
         st.episodes_done += 1
+        if self.tb is not None:
+            self.tb.episode(row, st.episodes_done)
         self.data = self.data.concat(ep.transitions)
         self.progress({"kind": "episode", **row, "budget": self.cfg.real_episodes})
 
     def record_epoch(self, row: dict) -> None:
         """One epochs.csv row for the current epoch (the counters are added here)."""
-        self.rd.append_epoch({"epoch": self.state.epoch, "real_episodes": self.state.episodes_done,
-                              "cumulative_unsafe_steps": self.state.cumulative_unsafe, **row})
+        full = {"epoch": self.state.epoch, "real_episodes": self.state.episodes_done,
+                "cumulative_unsafe_steps": self.state.cumulative_unsafe, **row}
+        self.rd.append_epoch(full)
+        if self.tb is not None:
+            self.tb.epoch(full, self.state.episodes_done)
         self.state.epochs_done += 1
+
+    def close(self) -> None:
+        """Flush and close what the run keeps open (the TensorBoard logger)."""
+        if self.tb is not None:
+            self.tb.close()
+            self.tb = None

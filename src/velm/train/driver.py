@@ -103,10 +103,13 @@ def _run(cfg: TrainConfig, card: Any, rd: RunDir, progress: ProgressFn | None, p
     if resume:
         run.resume()
     ctx = run.ctx
-    if not ctx.state.finished:
-        run.run()
-        ctx.state.finished = True
-        run.checkpoint()
+    try:
+        if not ctx.state.finished:
+            run.run()
+            ctx.state.finished = True
+            run.checkpoint()
+    finally:
+        ctx.close()
     summary = summarize(rd, cfg, shielded=run.shielded, stop_reason=ctx.state.stop_reason)
     rd.write_json("summary.json", summary)
     if plots:

@@ -21,6 +21,7 @@ def summarize(rd: RunDir, cfg: TrainConfig, *, shielded: bool, stop_reason: str 
     last = [m for m in explore if int(m["epoch"]) == last_epoch]
     steps = sum(int(m["steps"]) for m in explore)
     outcomes = [Verification(e["verification"]) for e in epochs]
+    bounds = [e for e in epochs if e.get("theorem1_bound") not in (None, "")]
     return {
         "benchmark": cfg.benchmark, "method": cfg.method, "seed": cfg.seed, "preset": cfg.preset,
         "real_episodes": len(metrics),
@@ -35,5 +36,9 @@ def summarize(rd: RunDir, cfg: TrainConfig, *, shielded: bool, stop_reason: str 
         "shield_seconds": sum(float(e["shield_seconds"] or 0) for e in epochs),
         "verified_epochs": sum(1 for v in outcomes if v is Verification.VERIFIED),
         "failed_epochs": sum(1 for v in outcomes if v.failed),
+        # Theorem 1 for the last model: an episode of the shielded policy is safe with probability at least
+        # (1 - delta_M)^H (None for a method without a model)
+        "theorem1_bound": float(bounds[-1]["theorem1_bound"]) if bounds else None,
+        "delta_model": float(bounds[-1]["delta_model"]) if bounds and bounds[-1].get("delta_model") else None,
         "stop_reason": stop_reason,
     }

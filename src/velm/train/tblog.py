@@ -112,7 +112,7 @@ class RunLogger:
         """The per-epoch scalars (an epochs.csv row); ``verify/verified`` is 1 for a verified epoch, 0 for a
         failed one and absent for an epoch without verification (epoch 0, the sac method)."""
         outcome = str(row.get("verification", "n/a"))
-        if outcome != "n/a" and outcome:
+        if outcome and not outcome.startswith("n/a"):  # n/a: the random phase, or a method without a shield
             self.logger.record("verify/verified", 1.0 if outcome == "verified" else 0.0)
         self._write(row, EPOCH_SCALARS, real_steps)
 
