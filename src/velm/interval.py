@@ -5,7 +5,7 @@ its endpoints in round-to-nearest and then moves them one ulp outward with ``np.
 rounds + - * / and sqrt correctly, so the exact real result lies within half an ulp of the computed one
 and one step outward encloses it. numpy's transcendental functions (sin, cos, exp, log, tanh) are not
 correctly rounded (SIMD paths are documented to a few ulp), so their results are widened by a generous
-``_ULPS`` ulps relative margin plus the smallest subnormal; arguments of sin/cos beyond ``_TRIG_MAX`` in
+``_ULPS`` ulps relative margin plus the smallest subnormal; arguments of sin/cos beyond ``TRIG_MAX`` in
 magnitude give [-1, 1] instead of trusting the argument reduction.
 
 An ``Interval`` stands for the set of reals between ``lo`` and ``hi`` (infinite endpoints mean unbounded).
@@ -23,50 +23,13 @@ import numpy as np
 import sympy
 
 from velm.errors import ExpressionError
+from velm.rounding import PHASE_SLACK, TRIG_MAX, enclose_rational, next_down, next_up, widen_hi, widen_lo
 
 __all__ = ["Interval", "eval_sympy", "PI", "enclose_rational", "next_down", "next_up"]
 
 _INF = np.inf
-_ULPS = 16.0
-_REL = _ULPS * 2.0**-52
-_TINY = 2.0**-1060  # absolute margin: covers 16 ulps of a subnormal result
-_TRIG_MAX = 2.0**20
-
-
-def next_down(x: Any) -> np.ndarray:
-    return np.nextafter(np.asarray(x, dtype=float), -_INF)
-
-
-def next_up(x: Any) -> np.ndarray:
-    return np.nextafter(np.asarray(x, dtype=float), _INF)
-
-
-def _widen_lo(v: np.ndarray) -> np.ndarray:
-    return next_down(v - np.abs(v) * _REL - _TINY)
-
-
-def _widen_hi(v: np.ndarray) -> np.ndarray:
-    return next_up(v + np.abs(v) * _REL + _TINY)
-
-
-def enclose_rational(value: Fraction) -> tuple[float, float]:
-    """The tightest pair of doubles lo <= value <= hi (exact rationals, including huge ones)."""
-    try:
-        f = float(value)
-    except OverflowError:
-        return (-math.inf, -sys_max()) if value < 0 else (sys_max(), math.inf)
-    if math.isinf(f):
-        return (-math.inf, -sys_max()) if value < 0 else (sys_max(), math.inf)
-    exact = Fraction(f)
-    if exact == value:
-        return f, f
-    if exact < value:
-        return f, math.nextafter(f, math.inf)
-    return math.nextafter(f, -math.inf), f
-
-
-def sys_max() -> float:
-    return float(np.finfo(float).max)
+_widen_lo = widen_lo
+_widen_hi = widen_hi
 
 
 def _fix_nan(x: np.ndarray, fill: float) -> np.ndarray:
@@ -351,8 +314,8 @@ def _has_point(lo: np.ndarray, hi: np.ndarray, phase: int) -> np.ndarray:
     with np.errstate(invalid="ignore", over="ignore"):
         tlo = lo * _TWO_OVER_PI
         thi = hi * _TWO_OVER_PI
-        slack_lo = np.abs(tlo) * 1e-12 + 1e-12
-        slack_hi = np.abs(thi) * 1e-12 + 1e-12
+        slack_lo = np.abs(tlo) * PHASE_SLACK + PHASE_SLACK
+        slack_hi = np.abs(thi) * PHASE_SLACK + PHASE_SLACK
         klo = np.ceil((tlo - slack_lo - phase) / 4.0)
         khi = np.floor((thi + slack_hi - phase) / 4.0)
     return ~(klo > khi)  # NaN -> True (conservative)
@@ -360,7 +323,7 @@ def _has_point(lo: np.ndarray, hi: np.ndarray, phase: int) -> np.ndarray:
 
 def _trig(x: Interval, fn, max_phase: int, min_phase: int) -> Interval:
     lo, hi = x.lo, x.hi
-    if lo.shape and np.array_equal(lo, hi) and np.all(np.abs(lo) <= _TRIG_MAX):
+    if lo.shape and np.array_equal(lo, hi) and np.all(np.abs(lo) <= TRIG_MAX):
         v = fn(lo)  # point arguments: no extremum can lie strictly inside
         return Interval._raw(np.maximum(_widen_lo(v), -1.0), np.minimum(_widen_hi(v), 1.0))
     with np.errstate(invalid="ignore"):
@@ -371,7 +334,7 @@ def _trig(x: Interval, fn, max_phase: int, min_phase: int) -> Interval:
     b = np.maximum(flo, fhi)
     out_lo = np.maximum(_widen_lo(a), -1.0)
     out_hi = np.minimum(_widen_hi(b), 1.0)
-    wide = ~np.isfinite(lo) | ~np.isfinite(hi) | (np.abs(lo) > _TRIG_MAX) | (np.abs(hi) > _TRIG_MAX)
+    wide = ~np.isfinite(lo) | ~np.isfinite(hi) | (np.abs(lo) > TRIG_MAX) | (np.abs(hi) > TRIG_MAX)
     wide |= (hi - lo) >= 6.0  # more than ~2pi minus slack: both extrema inside
     out_hi = np.where(wide | _has_point(lo, hi, max_phase), 1.0, out_hi)
     out_lo = np.where(wide | _has_point(lo, hi, min_phase), -1.0, out_lo)

@@ -27,7 +27,7 @@ import numpy as np
 
 __all__ = [
     "U", "ULP", "ETA", "ETA_FLOOR", "TINY", "LIBM_ULPS", "LIBM_REL", "POW_REL", "TRIG_MAX", "GAMMA_SLACK",
-    "FLOAT_MAX", "gamma", "up_factor", "next_up", "next_down", "up", "down", "widen_lo", "widen_hi",
+    "FLOAT_MAX", "PHASE_SLACK", "gamma", "up_factor", "ops_factor", "next_up", "next_down", "up", "down", "widen_lo", "widen_hi",
     "libm_lo", "libm_hi", "pow_up", "enclose_rational",
 ]
 
@@ -52,6 +52,9 @@ POW_REL = 1.0 + 40.0 * ULP
 TRIG_MAX = 2.0**20
 #: relative slack on every gamma(m) so that its own computation in floating point rounds upward
 GAMMA_SLACK = 2.0**-40
+#: relative and absolute slack of the test "does [lo, hi] contain an extremum (phase + 4k) pi/2 of sin/cos"
+#: (the arguments are multiplied by a rounded 2/pi): errs towards "contains", which gives the bound +-1
+PHASE_SLACK = 1e-12
 #: the largest finite double
 FLOAT_MAX = float(np.finfo(np.float64).max)
 
@@ -68,6 +71,12 @@ def up_factor(chain: int) -> float:
     """The factor ``1 + 2 gamma(chain)`` that turns a round-to-nearest chain of at most ``chain`` operations
     on non-negative numbers into an upper bound (each operation at most (1 + U), compounded)."""
     return 1.0 + 2.0 * gamma(chain)
+
+
+def ops_factor(ops: int) -> float:
+    """The factor ``1 + 2 ops U`` >= (1 + U)^ops (for ops U <= 1/2): a product or quotient of positive numbers
+    computed with ``ops`` roundings, multiplied by it, is an upper bound of the exact one."""
+    return 1.0 + 2.0 * ops * U
 
 
 def next_up(x: Any) -> np.ndarray:

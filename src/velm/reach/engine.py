@@ -35,7 +35,8 @@ from velm.errors import ReachError
 from velm.interval import Interval, eval_sympy, next_down, next_up
 from velm.reach import jit
 from velm.reach.program import Program, compile_program, run_interval, run_tm, run_tm_stacked
-from velm.reach.tm import TM, U, Basis, basis, gamma
+from velm.reach.tm import TM, Basis, basis
+from velm.rounding import U, gamma
 
 __all__ = ["ReachResult", "BatchReachResult", "StepTM", "CompiledModel", "compile_model", "reach", "reach_batch"]
 

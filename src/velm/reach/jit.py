@@ -30,9 +30,13 @@ import os
 
 import numpy as np
 
-from velm.interval import _REL, _TINY, _TRIG_MAX
 from velm.reach.program import Program, _head_tables
-from velm.reach.tm import SERIES_TOL, U, Basis
+from velm.reach.tm import SERIES_TOL, Basis
+from velm.rounding import GAMMA_SLACK, LIBM_REL, PHASE_SLACK, POW_REL, TINY, TRIG_MAX, U, ops_factor
+
+_REL, _TINY, _TRIG_MAX = LIBM_REL, TINY, TRIG_MAX
+_LAGRANGE_F = ops_factor(4)  # dmag * fmag^(k+1) / (k+1)! and the product with it
+_RECIP_LAG_F = ops_factor(2)  # fmag^(k+1) * dmag^(k+2)
 
 try:  # pragma: no cover - exercised by the import itself
     from numba import njit
@@ -188,8 +192,8 @@ def _has_point(lo, hi, phase):
     """Conservatively: does [lo, hi] contain (phase + 4k) pi/2 for an integer k (True when unsure)."""
     tlo = lo * _TWO_OVER_PI
     thi = hi * _TWO_OVER_PI
-    klo = math.ceil((tlo - (abs(tlo) * 1e-12 + 1e-12) - phase) / 4.0) if tlo == tlo else -1e300
-    khi = math.floor((thi + (abs(thi) * 1e-12 + 1e-12) - phase) / 4.0) if thi == thi else 1e300
+    klo = math.ceil((tlo - (abs(tlo) * PHASE_SLACK + PHASE_SLACK) - phase) / 4.0) if tlo == tlo else -1e300
+    khi = math.floor((thi + (abs(thi) * PHASE_SLACK + PHASE_SLACK) - phase) / 4.0) if thi == thi else 1e300
     return not (klo > khi)
 
 
@@ -213,7 +217,7 @@ def _trig_mag(lo, hi, is_sin):
 @njit(cache=True)
 def _pow_up(x, n):
     """Upper bound of x**n for x >= 0 (as ``tm._pow_up``: a power within 16 ulps, widened)."""
-    return x ** n * (1.0 + 40 * 2.0 ** -52) + 2.0 ** -1060
+    return x ** n * POW_REL + TINY
 
 
 @njit(cache=True)
@@ -319,13 +323,13 @@ def _series(F, Frad, mid, rad, lag, kk, out, deg, pi, pj, tt, K, g_mul, upf, eta
 @njit(cache=True)
 def gamma_jit(m):
     g = m * U / (1.0 - m * U)
-    return g * (1.0 + 2.0 ** -40)
+    return g * (1.0 + GAMMA_SLACK)
 
 
 @njit(cache=True)
 def _lagrange(dmag, fmag, kk, fact):
     r = dmag * _pow_up(fmag, kk + 1) / fact[kk + 1]
-    r = r * (1.0 + 8 * U) + _TINY
+    r = r * _LAGRANGE_F + _TINY
     return np.inf if r != r else r
 
 
@@ -442,7 +446,7 @@ def _reciprocal(a, ar, out, deg, pi, pj, tt, oddf, fact, K, g_mul, upf, eta):
         mid[j] = mg if j % 2 == 0 else -mg
         rad[j] = abs(mg) * (2.0 * gamma_jit(2 * j + 4)) + _TINY
     lag = _pow_up(fmag, kk + 1) * _pow_up(dmag, kk + 2)
-    lag = lag * (1.0 + 4 * U) + _TINY
+    lag = lag * _RECIP_LAG_F + _TINY
     if lag != lag:
         lag = np.inf
     r = _series(F, Frad, mid, rad, lag, kk, out, deg, pi, pj, tt, K, g_mul, upf, eta)

@@ -19,7 +19,8 @@ import sympy
 
 from velm.errors import ExpressionError
 from velm.interval import Interval, eval_sympy
-from velm.reach.tm import TM, U, Basis, gamma
+from velm.reach.tm import TM, Basis
+from velm.rounding import U, gamma
 
 __all__ = ["Program", "compile_program", "run_tm", "run_tm_stacked", "run_interval"]
 

@@ -28,31 +28,18 @@ from typing import Any
 
 import numpy as np
 
-from velm.interval import _REL, _TINY, _TRIG_MAX, Interval, next_down, next_up
+from velm.interval import Interval
+from velm.rounding import ETA, ETA_FLOOR, LIBM_REL, TINY, TRIG_MAX, U, gamma, next_down, next_up, ops_factor, \
+    pow_up, up_factor
 
 __all__ = ["Basis", "TM", "basis", "gamma"]
-
-U = 2.0**-53
-ETA = 2.0**-1074
-ETA_FLOOR = 2.0**-900
 #: Intrinsic expansions stop at the first order whose next term is below this (relative) size; the
 #: Lagrange remainder of the order actually used is always added, so this trades tightness, not soundness.
 SERIES_TOL = 1e-13
 
 
 _sum = np.add.reduce
-_POW_REL = 1.0 + 40 * 2.0**-52  # np.power within 16 ulps (assumption 2 of docs/soundness.md), plus slack
-
-
-def _pow_up(x: np.ndarray, n: int) -> np.ndarray:
-    """Upper bound of x**n for x >= 0 (numpy power, widened; inf stays inf)."""
-    return x**n * _POW_REL + 2.0**-1060
-
-
-def gamma(m: int) -> float:
-    """An upper bound of gamma_m = m u / (1 - m u) (rounding of a sum or dot product of m terms)."""
-    g = m * U / (1.0 - m * U)
-    return g * (1.0 + 2.0**-40)
+_pow_up = pow_up
 
 
 @dataclass
@@ -111,7 +98,7 @@ class Basis:
         self.g_mul = gamma(int(counts.max()) + 1)
         self.g_lin = gamma(4)
         chain = N + self.P + (k + 1) ** 2 + 64
-        self.upf = 1.0 + 2.0 * gamma(chain)
+        self.upf = up_factor(chain)
         # the additive term must cover underflow along the chain (chain * 2^-1074); 2^-900 is far above it and
         # keeps every bound a normal number (arithmetic on subnormals is ~100x slower in hardware)
         self.eta = max(chain * ETA, ETA_FLOOR)
@@ -385,9 +372,9 @@ class Basis:
             sc[..., 0] = s
             sc[..., 1] = c
             np.negative(sc[..., :2], out=sc[..., 2:])
-            esc = np.abs(sc[..., :2]) * _REL + _TINY
-            if c0.size and not np.abs(c0).max() <= _TRIG_MAX:  # also NaN
-                big = ~(np.abs(c0) <= _TRIG_MAX)  # do not trust argument reduction there: use [-1, 1]
+            esc = np.abs(sc[..., :2]) * LIBM_REL + TINY
+            if c0.size and not np.abs(c0).max() <= TRIG_MAX:  # also NaN
+                big = ~(np.abs(c0) <= TRIG_MAX)  # do not trust argument reduction there: use [-1, 1]
                 sc = np.where(big[..., None], 0.0, sc)
                 esc = np.where(big[..., None], 1.0, esc)
             k = self._order(fmag)
@@ -409,7 +396,7 @@ class Basis:
     def _lagrange(self, dmag: np.ndarray, fmag: np.ndarray, k: int) -> np.ndarray:
         """Upper bound of dmag * fmag^(k+1) / (k+1)!."""
         r = dmag * _pow_up(fmag, k + 1) / math.factorial(k + 1)
-        r = r * (1.0 + 8 * U) + _TINY
+        r = r * ops_factor(4) + TINY
         return np.where(r != r, np.inf, r)
 
     def exp(self, t: TM, cache: dict | None = None) -> TM:
@@ -417,7 +404,7 @@ class Basis:
         fmag = self.dev_mag(F)  # >= |F| on the domain
         k = self._order(fmag)
         e = np.exp(c0)
-        ee = np.abs(e) * _REL + _TINY
+        ee = np.abs(e) * LIBM_REL + TINY
         base = np.repeat(e[..., None], k + 1, axis=-1)
         mid, rad = self._fact_coeffs(base, np.repeat(ee[..., None], k + 1, axis=-1), k)
         dk1 = self.range(t).exp().mag()
@@ -439,10 +426,10 @@ class Basis:
         inv = 1.0 / c0
         mags = np.cumprod(np.repeat(inv[..., None], k + 1, axis=-1), axis=-1)
         mid = mags * self.alt_sign[: k + 1]
-        rad = np.abs(mags) * self.rec_rel[: k + 1] + _TINY
+        rad = np.abs(mags) * self.rec_rel[: k + 1] + TINY
         # remainder (-F)^(k+1) / xi^(k+2) with xi in c0 + [range F] = range(t)
         lag = _pow_up(fmag, k + 1) * _pow_up(dmag, k + 2)
-        lag = lag * (1.0 + 4 * U) + _TINY
+        lag = lag * ops_factor(2) + TINY
         lag = np.where(lag != lag, np.inf, lag)
         return self._series(F, mid, rad, lag), bad
 
