@@ -21,6 +21,7 @@ import numpy as np
 import sympy
 
 from velm.expr import symbol
+from velm.reach.compiled import ExactJacobian
 
 __all__ = ["Coordinates", "identity_coordinates", "modal_coordinates", "interval_matvec", "interval_matvec_point",
            "closed_loop_matrix"]
@@ -143,9 +144,16 @@ class Coordinates:
         eps = np.where(raw > 0, np.nextafter(raw * (1 + 4 * (n + 2) * _U), np.inf), 0.0)
         zmodel = SymbolicModel(znames, model.action_names, exprs, eps,
                                meta={"coordinates": "z = T s", "T": self.T.tolist()})
-        # the exact Jacobian, tied to these very expressions and symbols (velm.reach.engine.compile_model)
-        zmodel._jacobian = (zmodel.exprs, tuple(zmodel.symbols), self._chain_rule_jacobian(model, s_of_z, Tq))
+        # the exact Jacobian of these very expressions and symbols, for velm.reach (``jacobian=``, see below)
+        jac = ExactJacobian(tuple(zmodel.exprs), tuple(zmodel.symbols), self._chain_rule_jacobian(model, s_of_z, Tq))
+        self.__dict__.setdefault("_jacobians", {})[id(zmodel)] = (zmodel, jac)
         return zmodel
+
+    def jacobian(self, zmodel) -> ExactJacobian | None:
+        """The exact Jacobian (chain rule) of a model returned by :meth:`model`, to pass to ``velm.reach``
+        (``reach_batch(..., jacobian=...)``); None for any other model."""
+        hit = self.__dict__.get("_jacobians", {}).get(id(zmodel))
+        return hit[1] if hit is not None and hit[0] is zmodel else None
 
     def _chain_rule_jacobian(self, model, s_of_z: dict, Tq: list) -> tuple:
         """d z'_k / d (z, a) = sum_l T_kl (d f_l / d (s, a))(T^-1 z, a) [T^-1 on the state columns], exactly

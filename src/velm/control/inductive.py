@@ -24,16 +24,20 @@ import numpy as np
 
 from velm.control.coords import Coordinates
 from velm.errors import ReachError
+from velm.reach.options import ReachOptions, Status
 
 __all__ = ["InductiveSets", "inductive_sweep", "check_inductive", "box_losses", "clip_excess", "reach_options"]
 
 log = logging.getLogger(__name__)
 
 
-def reach_options(order: int = 4, cutoff: float = 1e-10, remainder_queue: int = 100,
+def reach_options(order: int | None = None, cutoff: float | None = None, remainder_queue: int | None = None,
                   state_clip: Any = None) -> dict:
-    """The keyword arguments passed to every ``velm.reach`` call."""
-    return {"order": order, "cutoff": cutoff, "remainder_queue": remainder_queue, "state_clip": state_clip}
+    """The keyword arguments passed to every ``velm.reach`` call: a validated :class:`velm.reach.ReachOptions`
+    (``options``; an argument left None keeps ReachOptions' default) and the state clip (``state_clip``)."""
+    given = {"order": order, "cutoff": cutoff, "remainder_queue": remainder_queue}
+    return {"options": ReachOptions.from_kwargs(**{k: v for k, v in given.items() if v is not None}),
+            "state_clip": state_clip}
 
 
 @dataclass
@@ -91,7 +95,9 @@ def inductive_sweep(model, K: np.ndarray, b: np.ndarray, low: np.ndarray, high: 
     transformed = coords is not None and not coords.identity
     if transformed:
         clip = options.pop("state_clip", None)   # replaced by a containment condition, see clip_excess
-        model = coords.model(model)
+        zmodel = coords.model(model)
+        options["jacobian"] = coords.jacobian(zmodel)
+        model = zmodel
         K = coords.gains(K)
         init_box = coords.to_z(init_box)
     boxes = np.full((P, H + 1, n, 2), np.nan)
@@ -106,7 +112,7 @@ def inductive_sweep(model, K: np.ndarray, b: np.ndarray, low: np.ndarray, high: 
         res = reach_batch(model, K[idx, i:i + 1], b[idx, i:i + 1], low, high, boxes[idx, i], 1, **options)
         calls += 1
         nxt = _inflate(np.asarray(res.boxes, dtype=float)[:, 1])
-        good = np.array([s == "ok" for s in res.status], dtype=bool) & np.all(np.isfinite(nxt), axis=(-2, -1))
+        good = np.array([s == Status.OK for s in res.status], dtype=bool) & np.all(np.isfinite(nxt), axis=(-2, -1))
         ok[idx[~good]] = False
         idx, nxt = idx[good], nxt[good]
         boxes[idx, i + 1] = nxt
@@ -171,7 +177,9 @@ def check_inductive(model, controller, boxes: np.ndarray, options: dict | None =
     clip = None
     if coords is not None and not coords.identity:
         clip = options.pop("state_clip", None)
-        model = coords.model(model)
+        zmodel = coords.model(model)
+        options["jacobian"] = coords.jacobian(zmodel)
+        model = zmodel
     boxes = np.asarray(boxes, dtype=float)
     H = controller.horizon
     if boxes.shape[0] != H + 1:
@@ -182,7 +190,7 @@ def check_inductive(model, controller, boxes: np.ndarray, options: dict | None =
     b = controller.b[:, None]
     res = reach_batch(model, K, b, controller.low, controller.high, boxes[:H], 1, **options)
     img = np.asarray(res.boxes, dtype=float)[:, 1]
-    status_ok = np.array([s == "ok" for s in res.status], dtype=bool)
+    status_ok = np.array([s == Status.OK for s in res.status], dtype=bool)
     inside = np.all((img[..., 0] >= boxes[1:, :, 0]) & (img[..., 1] <= boxes[1:, :, 1]), axis=-1)
     good = status_ok & inside
     if clip is not None:   # the unclipped z-model stands for the clipped one only inside the clip box

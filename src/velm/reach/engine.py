@@ -1,22 +1,24 @@
 """Closed-loop reachability: s_{t+1} in f(s_t, clip(K_t s_t + b_t, low, high)) + [-eps, eps].
 
-The set at step t is represented as ``X_t = { p_t(z) + G_t e : z in [-1,1]^n, e in [-1,1]^(Q n) }``:
+The set at step t is a :class:`SymbolicSet` ``X_t = { p_t(z) + G_t e : z in [-1,1]^n, e in [-1,1]^(Q n) }``:
 
 * ``p_t`` is a vector polynomial (order k) over the normalised initial-set variables z (the initial box is
   ``c + r z``), computed by running the compiled TM program of f on ``p_{t-1}``;
-* ``G_t e`` is the symbolic remainder (Flow*/POLAR): a queue of at most Q boxes J_i, each carried through
-  the point matrices Phi of the later steps instead of being re-boxed. Per step,
+* ``G_t e`` is the symbolic remainder (Flow*/POLAR): a queue of at most Q boxes, each carried through the
+  point matrices Phi of the later steps instead of being re-boxed. Per step,
 
       f(p + d, sat(K(p + d) + b)) - f(p, sat(Kp + b)) = A d,  A in Jx + Ju Lambda K  (mean value theorem)
 
   with Jx, Ju interval Jacobians of f over the whole step set and Lambda in [0, 1] the slope of the
-  saturation (1 where it is inactive on the whole set, 0 where it is saturated on one side). With
-  Phi = mid(A): A d in Phi d + rad(A)|d|, so G_{t+1} = [Phi G_t, diag(r)] where r collects the TM
-  remainder of f(p), rad(A) |G_t| 1, eps and the rounding error of the product Phi G_t.
+  saturation. With Phi = mid(A): A d in Phi d + rad(A)|d|, so G_{t+1} = [Phi G_t, diag(r)] where r collects
+  the TM remainder of f(p), rad(A) |G_t| 1, eps and the rounding error of the product Phi G_t.
 
-When the queue is full the oldest block is boxed and absorbed into the new one. Sound state clipping: an
-element whose set leaves the clip box is re-expressed as one TM, clipped (see ``Basis.clip``) and its queue
-restarted. See docs/soundness.md for the full argument.
+One step of :class:`_Engine` is the sequence of its methods, each the code of one part of docs/soundness.md §6:
+``observe`` (the box, the atoms, the controller), ``saturate`` (the controller's clip), ``image`` (f on the
+polynomial part and the cutoff), ``update_jacobian`` and ``update_slopes`` (Jacobian reuse, Phi), ``advance``
+(the remainder queue), ``clip_states`` (the state clip) and ``record_failures`` (divergence and vanishing
+denominators). Every bound is computed by a kernel of :mod:`velm.reach.jit`; every decision is made per
+batch element, so an element's result does not depend on the rest of its batch.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ import itertools
 import logging
 import time
 from dataclasses import dataclass
+from fractions import Fraction
 from functools import lru_cache
 from typing import Any, Sequence
 
@@ -32,28 +35,25 @@ import numpy as np
 import sympy
 
 from velm.errors import ReachError
-from velm.interval import Interval, eval_sympy, next_down, next_up
+from velm.interval import Interval, eval_sympy
 from velm.reach import jit
-from velm.reach.program import Program, compile_program, run_interval, run_tm, run_tm_stacked
-from velm.reach.tm import TM, Basis, basis
-from velm.rounding import U, gamma
+from velm.reach.compiled import CompiledModel, ExactJacobian, compile_model
+from velm.reach.inputs import BatchInputs, check_inputs
+from velm.reach.options import ReachOptions, Status
+from velm.reach.program import Program, compile_program
+from velm.reach.tm import Basis, basis
+from velm.rounding import gamma, next_down, next_up
 
-__all__ = ["ReachResult", "BatchReachResult", "StepTM", "CompiledModel", "compile_model", "reach", "reach_batch"]
+__all__ = ["ReachResult", "BatchReachResult", "StepTM", "SymbolicSet", "CompiledModel", "compile_model", "reach",
+           "reach_batch", "split_box", "JAC_STRETCH_MAX"]
 
 log = logging.getLogger(__name__)
-_sum = np.add.reduce
 
-
-def _all(x: np.ndarray) -> bool:
-    return bool(np.logical_and.reduce(x, axis=None))
-
-
-def _any(x: np.ndarray) -> bool:
-    return bool(np.logical_or.reduce(x, axis=None))
-
-OK = "ok"
-DIVERGED = "diverged"
-DENOM = "denominator may vanish"
+#: the Jacobian lookahead stretches each side of the region by at most this fraction of its width, which
+#: bounds what it can cost in tightness (sets that move fast relative to their size re-evaluate instead)
+JAC_STRETCH_MAX = 0.25
+#: the Jacobian region's padding has an absolute part of ``jac_pad`` times this times (1 + |lo| + |hi|)
+JAC_PAD_ABS = 1e-3
 
 
 # ----------------------------------------------------------------------------------------- results
@@ -71,8 +71,12 @@ class StepTM:
 
 @dataclass
 class ReachResult:
+    """One closed loop: boxes (horizon + 1, n, 2), the status (``Status.OK`` only when every bound behind the
+    boxes and atom bounds was computed) and the first failed step; with a spec the atoms' upper bounds
+    (horizon + 1, n_atoms), the per-step loss and the loss over steps 1..horizon."""
+
     boxes: np.ndarray
-    status: str
+    status: Status
     failed_step: int | None
     seconds: float
     atom_upper: np.ndarray | None = None
@@ -83,13 +87,15 @@ class ReachResult:
 
     @property
     def ok(self) -> bool:
-        return self.status == OK
+        return self.status == Status.OK
 
 
 @dataclass
 class BatchReachResult:
+    """B closed loops: boxes (B, horizon + 1, n, 2) and per element what :class:`ReachResult` holds."""
+
     boxes: np.ndarray
-    status: list[str]
+    status: list[Status]
     failed_step: list[int | None]
     seconds: float
     loss: np.ndarray | None = None
@@ -110,81 +116,73 @@ class BatchReachResult:
         )
 
 
-# ----------------------------------------------------------------------------------------- compile
+# ----------------------------------------------------------------------------------------- the set
 @dataclass
-class CompiledModel:
-    n: int
-    m: int
-    f: Program
-    jac: Program | None
-    jac_entries: list[tuple[int, int]]  # (row, column over state+action) per jac output
-    const_jac_lo: np.ndarray  # (n, n+m) constant entries (0 where not constant)
-    const_jac_hi: np.ndarray
+class SymbolicSet:
+    """The sets ``{ p(z) + G e : z in [-1, 1]^n, e in [-1, 1]^(Q n) }`` of a batch (soundness.md §6).
+
+    ``p`` (B, n, N): the polynomial part (no remainder of its own); ``G`` (B, n, Q n): the symbolic-remainder
+    queue, a ring buffer of Q blocks of n columns of which the first ``used`` columns are filled; ``g`` (B, n):
+    an upper bound of sum_cols |G| per row (the box radius of the symbolic part)."""
+
+    p: np.ndarray
+    G: np.ndarray
+    g: np.ndarray
+    used: int = 0
 
 
-@lru_cache(maxsize=128)
-def _compile_cached(exprs: tuple, symbols: tuple, n: int, jacobian: tuple | None = None) -> CompiledModel:
-    m = len(symbols) - n
-    f = compile_program(list(exprs), list(symbols), linear_head=True)
-    entries, jexprs = [], []
-    clo = np.zeros((n, n + m))
-    chi = np.zeros((n, n + m))
-    for i, e in enumerate(exprs):
-        for j, s in enumerate(symbols):
-            d = sympy.diff(e, s) if jacobian is None else jacobian[i][j]
-            if d == 0:
-                continue
-            if not d.free_symbols:
-                iv = eval_sympy(d, {})
-                clo[i, j], chi[i, j] = float(iv.lo), float(iv.hi)
-            else:
-                entries.append((i, j))
-                jexprs.append(d)
-    jac = compile_program(jexprs, list(symbols)) if jexprs else None
-    return CompiledModel(n, m, f, jac, entries, clo, chi)
+@dataclass
+class ControllerTM:
+    """The controller v = K_t x + b_t of one step over the set: the TM (``coef``, ``rad``) of K_t p + b_t, the
+    range [Vlo, Vhi] of v over the whole set (symbolic part included), its clip [Ulo, Uhi] to the action
+    bounds, and the saturation pattern ``code`` (1: inside the bounds, 2: saturated on one side, 0: partly)."""
+
+    coef: np.ndarray
+    rad: np.ndarray
+    Vlo: np.ndarray
+    Vhi: np.ndarray
+    Ulo: np.ndarray
+    Uhi: np.ndarray
+    code: np.ndarray
+    all_inside: bool
 
 
-def compile_model(model: Any) -> CompiledModel:
-    """Compile a SymbolicModel's expressions and their Jacobian once (cached on the expressions).
+@dataclass
+class Observation:
+    """What a step's set gives: its box [Rlo, Rhi], the reported box [lo, hi] (the initial box at step 0),
+    ``big`` where it is not finite or beyond ``divergence``, and the controller of the step (None without
+    actions or after the last step)."""
 
-    A model may carry its exact Jacobian as ``model._jacobian = (exprs, symbols, rows)`` (n rows of sympy
-    expressions over its states and actions), as the models in modal coordinates do (``velm.control.coords``:
-    the chain rule through the rational change of coordinates); it is used only while the model's expressions
-    and symbols are those very objects, otherwise sympy differentiates the expressions."""
-    syms = tuple(model.symbols)
-    exprs = tuple(model.exprs)
-    jac = getattr(model, "_jacobian", None)
-    if jac is not None:
-        j_exprs, j_syms, rows = jac
-        same = len(j_exprs) == len(exprs) and len(j_syms) == len(syms) and \
-            all(a is b for a, b in zip(j_exprs, exprs)) and all(a is b for a, b in zip(j_syms, syms))
-        jac = rows if same else None
-    return _compile_cached(exprs, syms, model.n_state, jac)
+    Rlo: np.ndarray
+    Rhi: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    big: np.ndarray
+    controller: ControllerTM | None
 
 
-@lru_cache(maxsize=64)
-def _compile_atom(expr: sympy.Expr, symbols: tuple) -> Program:
-    return compile_program([expr], list(symbols))
+@dataclass
+class JacobianRegions:
+    """Interval Jacobians (B, n, n + m) and, per element, the box over states and actions they bound."""
+
+    Jlo: np.ndarray
+    Jhi: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    valid: np.ndarray
+    evaluations: int = 0
 
 
-@lru_cache(maxsize=256)
-def _linear_atom_tables(atoms: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Midpoints, radii and constant upper bounds enclosing the exact coefficients of linear atoms."""
-    A_iv = [[_exact_interval(c) for c in coeffs] for coeffs, _ in atoms]
-    Am = np.array([[float(c.mid) for c in row] for row in A_iv])
-    Ar = np.array([[float(c.rad) if c.hi != c.lo else 0.0 for c in row] for row in A_iv])
-    c_hi = np.array([float(_exact_interval(const).hi) for _, const in atoms])
-    return Am, Ar, c_hi
+@dataclass
+class Slopes:
+    """Phi (B, n, n), JrP >= rad(A) + gamma_{n+1} |Phi| (B, n, n) and where either is not finite, with what they
+    were computed from (the Jacobians' evaluation count, the gain index, the saturation pattern)."""
 
-
-def _exact_interval(x: Any) -> Interval:
-    if isinstance(x, sympy.Basic):
-        return eval_sympy(x, {})
-    from fractions import Fraction
-
-    if isinstance(x, (int, Fraction)):
-        return Interval.from_number(x)
-    return Interval.from_number(float(x))
+    Phi: np.ndarray
+    JrP: np.ndarray
+    bad: np.ndarray
+    key: tuple
+    code: np.ndarray
 
 
 # ----------------------------------------------------------------------------------------- helpers
@@ -204,84 +202,366 @@ def split_box(box: Any, parts_per_dim: int | Sequence[int]) -> np.ndarray:
     return np.array([[edges[i][c[i]] for i in range(n)] for c in combos], dtype=float)
 
 
-def _inside(R: Interval, Ub: Interval, region: tuple, m: int) -> bool:
-    ok = _all((R.lo >= region[0]) & (R.hi <= region[1]))  # NaN: not inside
-    if ok and m:
-        ok = _all((Ub.lo >= region[2]) & (Ub.hi <= region[3]))
-    return ok
+@lru_cache(maxsize=64)
+def _compile_atom(expr: sympy.Expr, symbols: tuple) -> Program:
+    return compile_program([expr], list(symbols), linear_head=True)
 
 
-def _eval_jacobian(cm: "CompiledModel", R: Interval, Ub: Interval, low, high, Jlo, Jhi, pad: float,
-                   shift_R=None, shift_U=None, use_jit: bool = False):
-    """Fill the dynamic entries of Jlo/Jhi with interval derivatives over R x Ub padded by ``pad`` times its
-    width and stretched by ``shift`` = (lo, hi) moves (the expected drift and growth of the sets over the next
-    steps), so that later
-    steps can reuse it. Falls back to the unpadded region when the padded one would contain a vanishing
-    denominator. Returns the region used and the may-vanish mask."""
-    def padded(iv: Interval, shift, lo_b=None, hi_b=None) -> Interval:
-        w = iv.hi - iv.lo
-        extra = pad * w + pad * 1e-3 * (1.0 + np.abs(iv.lo) + np.abs(iv.hi))
-        lo, hi = iv.lo - extra, iv.hi + extra
-        if shift is not None:
-            lo = np.minimum(lo, lo + shift[0])
-            hi = np.maximum(hi, hi + shift[1])
-        lo, hi = next_down(lo), next_up(hi)
-        if lo_b is not None:
-            lo, hi = np.maximum(lo, lo_b), np.minimum(hi, hi_b)
-        # any region containing R x Ub is sound; keep R x Ub itself if the arithmetic went wrong
-        lo = np.where(lo <= iv.lo, lo, iv.lo)
-        hi = np.where(hi >= iv.hi, hi, iv.hi)
-        return Interval._raw(lo, hi)
-
-    n, m = cm.n, cm.m
-    for attempt in (0, 1):
-        Rp = padded(R, shift_R) if attempt == 0 and pad > 0 else R
-        Up = padded(Ub, shift_U, low, high) if attempt == 0 and pad > 0 and m else Ub
-        if use_jit:  # the same interval program, compiled (velm.reach.jit.run_interval_program)
-            rows, cols = _jac_index(cm)
-            xlo = np.concatenate([Rp.lo, Up.lo], axis=1) if m else np.ascontiguousarray(Rp.lo)
-            xhi = np.concatenate([Rp.hi, Up.hi], axis=1) if m else np.ascontiguousarray(Rp.hi)
-            jbad = jit.run_interval_program(*jit.encode_program(cm.jac), xlo, xhi, rows, cols, Jlo, Jhi)
-            if _any(jbad) and attempt == 0 and pad > 0:
-                continue
-            return (Rp.lo, Rp.hi, Up.lo, Up.hi), jbad
-        ins = [Rp[:, i] for i in range(n)] + [Up[:, j] for j in range(m)]
-        jvals, jbad = run_interval(cm.jac, ins)
-        if jbad.any() and attempt == 0 and pad > 0:
-            continue
-        for (i, j), iv in zip(cm.jac_entries, jvals):
-            Jlo[:, i, j] = iv.lo
-            Jhi[:, i, j] = iv.hi
-        return (Rp.lo, Rp.hi, Up.lo, Up.hi), jbad
-    raise AssertionError("unreachable")
+def _exact_interval(x: Any) -> Interval:
+    if isinstance(x, sympy.Basic):
+        return eval_sympy(x, {})
+    if isinstance(x, (int, Fraction)):
+        return Interval.from_number(x)
+    return Interval.from_number(float(x))
 
 
-def _jac_index(cm: "CompiledModel") -> tuple[np.ndarray, np.ndarray]:
-    hit = getattr(cm, "_jac_index", None)
-    if hit is None:
-        hit = (np.array([i for i, _ in cm.jac_entries], dtype=np.int64),
-               np.array([j for _, j in cm.jac_entries], dtype=np.int64))
-        cm._jac_index = hit
-    return hit
+@lru_cache(maxsize=256)
+def _linear_atom_tables(atoms: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Midpoints, radii and constant upper bounds enclosing the exact coefficients of linear atoms."""
+    A_iv = [[_exact_interval(c) for c in coeffs] for coeffs, _ in atoms]
+    Am = np.array([[float(c.mid) for c in row] for row in A_iv])
+    Ar = np.array([[float(c.rad) if c.hi != c.lo else 0.0 for c in row] for row in A_iv])
+    c_hi = np.array([float(_exact_interval(const).hi) for _, const in atoms])
+    return Am, Ar, c_hi
 
 
-#: the Jacobian lookahead stretches each side of the region by at most this fraction of its width, which
-#: bounds what it can cost in tightness (sets that move fast relative to their size re-evaluate instead)
-JAC_STRETCH_MAX = 0.25
+def _padded(lo: np.ndarray, hi: np.ndarray, pad: float, shift: tuple | None, bound_lo=None, bound_hi=None):
+    """The box [lo, hi] padded by ``pad`` of its width (plus a small absolute part) and stretched by ``shift``
+    = (lo, hi) moves, intersected with the bounds; any box containing [lo, hi] is a valid region, and [lo, hi]
+    itself is kept where the arithmetic went wrong."""
+    extra = pad * (hi - lo) + pad * JAC_PAD_ABS * (1.0 + np.abs(lo) + np.abs(hi))
+    plo, phi = lo - extra, hi + extra
+    if shift is not None:
+        plo = np.minimum(plo, plo + shift[0])
+        phi = np.maximum(phi, phi + shift[1])
+    plo, phi = next_down(plo), next_up(phi)
+    if bound_lo is not None:
+        plo, phi = np.maximum(plo, bound_lo), np.minimum(phi, bound_hi)
+    return np.where(plo <= lo, plo, lo), np.where(phi >= hi, phi, hi)
 
 
-def _stretch(iv: Interval, prev: Interval, steps: float, cap: float) -> tuple[np.ndarray, np.ndarray]:
+def _stretch(lo, hi, prev_lo, prev_hi, steps: float, cap: float) -> tuple[np.ndarray, np.ndarray]:
     """(lo, hi) shifts: ``steps`` times the last move of each endpoint, each at most ``cap`` times the width."""
-    lim = cap * (iv.hi - iv.lo)
-    return (np.maximum(steps * (iv.lo - prev.lo), -lim), np.minimum(steps * (iv.hi - prev.hi), lim))
+    lim = cap * (hi - lo)
+    return np.maximum(steps * (lo - prev_lo), -lim), np.minimum(steps * (hi - prev_hi), lim)
 
 
-def _matvec_up(A: np.ndarray, x: np.ndarray, Bs: Basis) -> np.ndarray:
-    """Upper bound of A @ x for non-negative A (..., r, c) and x (..., c)."""
-    return Bs.up((A @ x[..., None])[..., 0])
+# ----------------------------------------------------------------------------------------- the engine
+class _Engine:
+    """The state and the per-step work of one ``reach_batch`` call (see the module docstring)."""
+
+    def __init__(self, cm: CompiledModel, inp: BatchInputs, options: ReachOptions, spec: Any, state_names,
+                 symbols, keep_tms: bool):
+        self.cm, self.inp, self.opt = cm, inp, options
+        n, m = cm.n, cm.m
+        self.n, self.m, self.B, self.H = n, m, inp.size, inp.horizon
+        self.Q = options.remainder_queue
+        self.Bs: Basis = basis(n, options.order)
+        Bs = self.Bs
+        self.N = Bs.N
+        self.tabs = Bs.tables()
+        self.upf, self.eta = Bs.upf, Bs.eta
+        # the longest sums of the queue: sum |G| over Q n columns (plus a few terms around them)
+        self.upf_q = Bs.upf_for(self.Q * n + n + 8)
+        self.gn, self.gm = gamma(n + 1), gamma(m + 1)
+        self.enc = jit.encode_program(cm.f)
+        self.jac_enc = jit.encode_program(cm.jac) if cm.jac is not None else None
+        self.lookahead = options.jac_lookahead
+        if self.lookahead is None:  # stretch only Jacobians that are costly to evaluate (intrinsics, divisions)
+            self.lookahead = 4.0 if cm.costly_jacobian else 0.0
+        self._prepare_spec(spec, state_names, symbols)
+        self._prepare_controllers()
+        B, N = self.B, self.N
+        self.zero_rad = np.zeros((B, n))
+        self.zero_u, self.zero_ur = np.zeros((B, 0, N)), np.zeros((B, 0))
+        self.has_clip = inp.clip_lo is not None
+        self.clip_lo = inp.clip_lo if self.has_clip else np.zeros(n)
+        self.clip_hi = inp.clip_hi if self.has_clip else np.zeros(n)
+        self.status = [Status.OK] * B
+        self.failed: list[int | None] = [None] * B
+        self.alive = np.ones(B, dtype=bool)
+        self.boxes = np.full((B, self.H + 1, n, 2), np.nan)
+        self.boxes[:, 0] = inp.boxes
+        self.tms: list[list[StepTM]] | None = [[] for _ in range(B)] if keep_tms else None
+        self.jac = JacobianRegions(np.broadcast_to(cm.const_jac_lo, (B, n, n + m)).copy(),
+                                   np.broadcast_to(cm.const_jac_hi, (B, n, n + m)).copy(),
+                                   np.zeros((B, n + m)), np.zeros((B, n + m)), np.zeros(B, dtype=bool))
+        self.prev_region: tuple | None = None
+        self.slopes: Slopes | None = None
+
+    # ------------------------------------------------------------------ preparation
+    def _prepare_spec(self, spec, state_names, symbols) -> None:
+        if spec is not None and tuple(getattr(spec, "names", state_names)) != tuple(state_names):
+            raise ReachError(
+                f"the spec is over the variables {tuple(spec.names)} but the model's states are "
+                f"{tuple(state_names)}: parse the spec with the model's state names, in order"
+            )
+        self.spec = spec
+        self.atoms = list(spec.atoms) if spec is not None else []
+        self.lin_idx = [i for i, a in enumerate(self.atoms) if a.linear]
+        self.poly_idx = [i for i, a in enumerate(self.atoms) if not a.linear]
+        n = self.n
+        if self.lin_idx:
+            Am, Ar, c_hi = _linear_atom_tables(tuple((tuple(self.atoms[i].coeffs_exact), self.atoms[i].const_exact)
+                                                     for i in self.lin_idx))
+            self.Am = Am
+            self.Ar, self.c_hi = np.ascontiguousarray(Ar, dtype=float), np.ascontiguousarray(c_hi, dtype=float)
+            self.ar_any = bool(np.any(Ar))
+        else:
+            self.Am, self.Ar, self.c_hi, self.ar_any = None, np.zeros((0, n)), np.zeros(0), False
+        self.n_lin = len(self.lin_idx)
+        state_syms = tuple(symbols[:n])
+        self.poly_encs = [jit.encode_program(_compile_atom(self.atoms[i].expr, state_syms)) for i in self.poly_idx]
+        self.atom_upper = np.full((self.B, self.H + 1, len(self.atoms)), np.inf) if self.atoms else None
+
+    def _prepare_controllers(self) -> None:
+        """The gain index of every step, and all steps' stacked rows M = [atoms; K_t], |M| and biases."""
+        inp, B = self.inp, self.B
+        Hk = inp.K.shape[1]
+        self.kidx = np.minimum(inp.t0 + np.arange(self.H), Hk - 1)
+        steps = len(self.kidx)
+        self.same = np.zeros(steps, dtype=bool)  # the gain of step t equals the previous step's (every element)
+        if steps > 1:
+            a_, b_ = self.kidx[1:], self.kidx[:-1]
+            self.same[1:] = (a_ == b_) | (np.all(inp.K[:, a_] == inp.K[:, b_], axis=(0, 2, 3))
+                                          & np.all(inp.b[:, a_] == inp.b[:, b_], axis=(0, 2)))
+        Kst = np.moveaxis(inp.K[:, self.kidx], 1, 0)  # (steps, B, m, n)
+        self.M_steps = np.ascontiguousarray(Kst if not self.n_lin else np.concatenate(
+            [np.broadcast_to(self.Am, (steps, B, self.n_lin, self.n)), Kst], axis=2))
+        self.aM_steps = np.abs(self.M_steps)
+        self.b_steps = np.ascontiguousarray(np.moveaxis(inp.b[:, self.kidx], 1, 0))  # (steps, B, m)
+
+    def initial_set(self) -> tuple[SymbolicSet, np.ndarray, np.ndarray]:
+        """p_0 = c + r z with c = fl(mid) and r = next_up(max(hi - c, c - lo)) (0 where the side is a point),
+        G_0 = 0; returns the set and (c, r)."""
+        boxes = self.inp.boxes
+        center = boxes[..., 0] * 0.5 + boxes[..., 1] * 0.5
+        half = np.maximum(boxes[..., 1] - center, center - boxes[..., 0])
+        # a difference rounds to 0 only when it is exactly 0 (gradual underflow): then the side is the point
+        # c itself and its scale is 0 (no subnormal coefficients, which are slow in hardware)
+        scale = np.where(half == 0.0, 0.0, next_up(half))
+        p = np.zeros((self.B, self.n, self.N))
+        p[:, :, 0] = center
+        p[:, np.arange(self.n), self.Bs.linear_index] = scale
+        G = np.zeros((self.B, self.n, self.Q * self.n))
+        return SymbolicSet(p, G, np.zeros((self.B, self.n)), 0), center, scale
+
+    # ------------------------------------------------------------------ §6, §7: the box, the atoms, the controller
+    def observe(self, t: int, S: SymbolicSet, box: tuple | None = None) -> Observation:
+        """The box of S (reported as ``box`` where given), the atom bounds of step t (into ``atom_upper``) and
+        the controller's TM for step t with its saturation pattern."""
+        m, n = self.m, self.n
+        ti = min(t, len(self.kidx) - 1)
+        has_ctl = bool(m and t < self.H)
+        bt = self.b_steps[ti] if m else self.zero_ur
+        box_lo, box_hi = (np.ascontiguousarray(box[0], dtype=float), np.ascontiguousarray(box[1], dtype=float)) \
+            if box is not None else (self.zero_rad, self.zero_rad)
+        Rlo, Rhi, lo, hi, big, vals, vc, vrad, Vlo, Vhi, _bv, Ulo, Uhi, _inside, code, all_inside = jit.observe(
+            S.p, S.G, S.used, S.g, self.M_steps[ti], self.aM_steps[ti], self.n_lin, self.gn, self.Ar, self.ar_any,
+            self.c_hi, bt, has_ctl, box_lo, box_hi, box is not None, self.inp.low, self.inp.high,
+            float(self.opt.divergence), self.Bs.oddf, self.upf, self.upf_q, self.eta)
+        if self.atoms:
+            self._record_atoms(t, S, vals)
+        ctl = ControllerTM(vc, vrad, Vlo, Vhi, Ulo, Uhi, code, bool(all_inside)) if has_ctl else None
+        return Observation(Rlo, Rhi, lo, hi, big, ctl)
+
+    def _record_atoms(self, t: int, S: SymbolicSet, lin_vals: np.ndarray) -> None:
+        """Upper bounds of every atom over the set: linear ones from ``observe``, polynomial ones as the upper
+        end of the range of their program run on the TMs (p, g)."""
+        allv = np.full((self.B, len(self.atoms)), np.inf)
+        if self.n_lin:
+            allv[:, self.lin_idx] = lin_vals
+        for j, enc in zip(self.poly_idx, self.poly_encs):
+            c, r, _, _, _ = jit.run_program(*enc, S.p, np.ascontiguousarray(S.g), self.zero_u, self.zero_ur,
+                                            *self.tabs, 0.0, False)
+            allv[:, j] = jit.tm_range(c, r, self.Bs.oddf, self.upf, self.eta)[1][:, 0]
+        allv = np.where(np.isnan(allv), np.inf, allv)  # not computed: the trivial bound
+        self.atom_upper[:, t] = np.where(self.alive[:, None], allv, np.inf)
+
+    # ------------------------------------------------------------------ §6 polynomial part
+    def saturate(self, ctl: ControllerTM | None) -> tuple[np.ndarray, np.ndarray]:
+        """The TMs of u = clip(v, low, high) on the polynomial part (v = K_t p + b_t)."""
+        if ctl is None:
+            return self.zero_u, self.zero_ur
+        if ctl.all_inside:  # then also the range of v is inside
+            return ctl.coef, ctl.rad
+        vlo, vhi = jit.tm_range(ctl.coef, ctl.rad, self.Bs.oddf, self.upf, self.eta)
+        return jit.saturate(ctl.coef, ctl.rad, vlo, vhi, self.inp.low, self.inp.high, self.upf, self.eta)
+
+    def image(self, S: SymbolicSet, uc: np.ndarray, ur: np.ndarray) -> tuple:
+        """The TMs (q, R_q) of f(p(z), u(z)), the cutoff swept into R_q (with ``rescale`` relative to each
+        output's magnitude: Flow*'s normalised units, §6a); also the may-vanish-denominator mask and the range
+        [qlo, qhi] of q. Returns qc, qr, bad, qlo, qhi."""
+        return jit.run_program(*self.enc, S.p, self.zero_rad, uc, ur, *self.tabs, float(self.opt.cutoff),
+                               bool(self.opt.rescale))
+
+    # ------------------------------------------------------------------ §6 slopes
+    def update_jacobian(self, obs: Observation) -> np.ndarray:
+        """Re-evaluate the interval Jacobians of the elements whose step box R x U left the region they were
+        evaluated over (padded by ``jac_pad``, stretched by ``jac_lookahead`` times the last move); an element
+        whose padded region contains a vanishing denominator is evaluated on R x U itself. Returns the
+        elements whose denominator may vanish on R x U."""
+        n, m, J = self.n, self.m, self.jac
+        ctl = obs.controller
+        Ulo = ctl.Ulo if ctl is not None else np.zeros((self.B, m))
+        Uhi = ctl.Uhi if ctl is not None else np.zeros((self.B, m))
+        xlo = np.concatenate([obs.Rlo, Ulo], axis=1)
+        xhi = np.concatenate([obs.Rhi, Uhi], axis=1)
+        inside = np.logical_and.reduce((xlo >= J.lo) & (xhi <= J.hi), axis=1)  # NaN: not inside
+        need = self.alive & ~(J.valid & inside)
+        prev = self.prev_region
+        self.prev_region = (xlo, xhi)
+        bad = np.zeros(self.B, dtype=bool)
+        if not need.any():
+            return bad
+        idx = np.flatnonzero(need)
+        lo, hi = xlo[idx], xhi[idx]
+        pad = self.opt.jac_pad
+        if pad > 0:
+            shift = None
+            if self.lookahead > 0 and prev is not None:  # stretch along the last step's moves
+                shift = _stretch(lo, hi, prev[0][idx], prev[1][idx], self.lookahead, JAC_STRETCH_MAX)
+            plo, phi = np.empty_like(lo), np.empty_like(hi)
+            sr = None if shift is None else (shift[0][:, :n], shift[1][:, :n])
+            plo[:, :n], phi[:, :n] = _padded(lo[:, :n], hi[:, :n], pad, sr)
+            if m:
+                su = None if shift is None else (shift[0][:, n:], shift[1][:, n:])
+                plo[:, n:], phi[:, n:] = _padded(lo[:, n:], hi[:, n:], pad, su, self.inp.low, self.inp.high)
+            jbad = self._evaluate(idx, plo, phi)
+            if jbad.any():  # the padded region may contain a vanishing denominator: the step box itself
+                retry = jbad
+                plo[retry], phi[retry] = lo[retry], hi[retry]
+                jbad[retry] = self._evaluate(idx[retry], lo[retry], hi[retry])
+            lo, hi = plo, phi
+        else:
+            jbad = self._evaluate(idx, lo, hi)
+        J.lo[idx], J.hi[idx] = lo, hi
+        J.valid[idx] = True
+        J.evaluations += 1
+        bad[idx] = jbad
+        return bad
+
+    def _evaluate(self, idx: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """Interval Jacobians of elements ``idx`` over the boxes [lo, hi] (over states and actions)."""
+        Jlo, Jhi = self.jac.Jlo[idx], self.jac.Jhi[idx]
+        jbad = jit.run_interval_program(*self.jac_enc, np.ascontiguousarray(lo), np.ascontiguousarray(hi),
+                                        self.cm.jac_rows, self.cm.jac_cols, Jlo, Jhi)
+        self.jac.Jlo[idx], self.jac.Jhi[idx] = Jlo, Jhi
+        return jbad
+
+    def update_slopes(self, t: int, ctl: ControllerTM | None) -> Slopes:
+        """Phi and JrP of step t, recomputed when the Jacobians, the gain or the saturation pattern changed
+        (the kernel computes each element from its own numbers, so recomputing an unchanged element gives the
+        same matrices)."""
+        kt = int(self.kidx[t])
+        sl = self.slopes
+        code = ctl.code if ctl is not None else np.zeros((self.B, 0), dtype=np.int8)
+        all_inside = ctl.all_inside if ctl is not None else True
+        key = (self.jac.evaluations, kt if t == 0 or not self.same[t] or sl is None else sl.key[1])
+        if sl is not None and key == sl.key and np.array_equal(code, sl.code):
+            return sl
+        Phi, JrP, bad = jit.phi_update(self.jac.Jlo, self.jac.Jhi, np.ascontiguousarray(self.inp.K[:, kt]), code,
+                                       all_inside, self.n, self.gm, self.gn, self.upf, self.eta)
+        self.slopes = Slopes(Phi, JrP, bad, key, code)
+        return self.slopes
+
+    # ------------------------------------------------------------------ §6 symbolic remainder, state clip
+    def advance(self, t: int, S: SymbolicSet, spare: np.ndarray, sl: Slopes, q: tuple) -> tuple[SymbolicSet, np.ndarray]:
+        """X_{t+1} = { q(z) + [Phi G_t, diag(r)] e } written into ``spare``; returns it and the elements whose
+        box leaves the state clip box."""
+        qc, qr, _bad, qlo, qhi = q
+        gnew, leave = jit.remainder_update(sl.Phi, sl.JrP, S.G, spare, t, self.Q, qr, S.g, self.inp.eps, qlo, qhi,
+                                           self.clip_lo, self.clip_hi, self.has_clip, self.upf, self.upf_q,
+                                           self.eta)
+        return SymbolicSet(qc, spare, gnew, min(t + 1, self.Q) * self.n), leave
+
+    def clip_states(self, t: int, S: SymbolicSet, leave: np.ndarray) -> SymbolicSet:
+        """Elements whose set leaves the clip box: re-expressed as the one TM (q, g), clipped, the queue
+        restarted with the clipped TM's remainder."""
+        if not (self.has_clip and leave.any()):
+            return S
+        lo, hi = jit.tm_range(S.p, S.g, self.Bs.oddf, self.upf, self.eta)
+        cc, cr = jit.saturate(S.p, S.g, lo, hi, self.clip_lo, self.clip_hi, self.upf, self.eta)
+        p = np.where(leave[:, None, None], cc, S.p)
+        li = np.flatnonzero(leave)
+        diag = np.arange(self.n)
+        w = t % self.Q
+        S.G[li] = 0.0
+        S.G[li[:, None], diag[None, :], w * self.n + diag[None, :]] = cr[li]
+        g = np.where(leave[:, None], self.Bs.up(cr), S.g)
+        return SymbolicSet(p, S.G, g, S.used)
+
+    # ------------------------------------------------------------------ failures
+    def record_failures(self, t: int, denominator: np.ndarray, diverged: np.ndarray) -> np.ndarray:
+        """Mark the alive elements with a bound that could not be computed at step t (a denominator that may
+        vanish; a set that is not finite, beyond ``divergence``, or non-finite slopes); returns them."""
+        newly = self.alive & (denominator | diverged)
+        for i in np.flatnonzero(newly):
+            self.status[i] = Status.DENOMINATOR if denominator[i] else Status.DIVERGED
+            self.failed[i] = t
+            log.debug("reach: element %d %s at step %d", i, self.status[i], t)
+        self.alive &= ~newly
+        return newly
+
+    def keep(self, S: SymbolicSet, center: np.ndarray, scale: np.ndarray) -> None:
+        if self.tms is not None:
+            for i in range(self.B):
+                self.tms[i].append(StepTM(S.p[i].copy(), S.g[i].copy(), self.Bs.exponents, center[i], scale[i]))
+
+    # ------------------------------------------------------------------ the loop
+    def run(self) -> BatchReachResult:
+        start = time.perf_counter()
+        S, center, scale = self.initial_set()
+        spare = np.zeros_like(S.G)
+        obs = self.observe(0, S, (self.inp.boxes[..., 0], self.inp.boxes[..., 1]))
+        self.keep(S, center, scale)
+        for t in range(self.H):
+            ctl = obs.controller
+            uc, ur = self.saturate(ctl)
+            q = self.image(S, uc, ur)
+            denom = q[2].copy()
+            if self.cm.jac is not None:
+                denom |= self.update_jacobian(obs)
+            sl = self.update_slopes(t, ctl)
+            S_next, leave = self.advance(t, S, spare, sl, q)
+            S_next = self.clip_states(t, S_next, leave)
+            spare, S = S.G, S_next
+            obs = self.observe(t + 1, S)
+            newly = self.record_failures(t + 1, denom, obs.big | sl.bad)
+            if newly.any():
+                dead = ~self.alive
+                S.p[dead] = 0.0
+                S.G[dead] = 0.0
+                S.g[dead] = 0.0
+                lo = np.where(dead[:, None], -np.inf, obs.lo)
+                hi = np.where(dead[:, None], np.inf, obs.hi)
+                obs = self.observe(t + 1, S, (lo, hi))
+            self.boxes[:, t + 1, :, 0] = obs.lo
+            self.boxes[:, t + 1, :, 1] = obs.hi
+            self.keep(S, center, scale)
+            if not self.alive.any():
+                self.boxes[:, t + 2:, :, 0] = -np.inf
+                self.boxes[:, t + 2:, :, 1] = np.inf
+                break
+        return self.result(time.perf_counter() - start)
+
+    def result(self, seconds: float) -> BatchReachResult:
+        loss = step_loss = None
+        if self.atoms:
+            step_loss = np.asarray(self.spec.combine(self.atom_upper), dtype=float)
+            loss = np.max(step_loss[:, 1:], axis=1)
+            loss = np.where(np.array([s == Status.OK for s in self.status]), loss, np.inf)
+        log.debug("reach: %d Jacobian evaluations over %d steps", self.jac.evaluations, self.H)
+        return BatchReachResult(boxes=self.boxes, status=self.status, failed_step=self.failed, seconds=seconds,
+                                loss=loss, step_loss=step_loss, atom_upper=self.atom_upper, tms=self.tms)
 
 
-# ----------------------------------------------------------------------------------------- engine
+def _options(options: ReachOptions | None, kwargs: dict) -> ReachOptions:
+    if options is not None and not isinstance(options, ReachOptions):
+        raise ReachError(f"options must be a velm.reach.ReachOptions, got {type(options).__name__}")
+    return ReachOptions.from_kwargs(options, **kwargs) if kwargs else (options or ReachOptions())
+
+
 def reach_batch(
     model: Any,
     K: Any,
@@ -292,16 +572,12 @@ def reach_batch(
     horizon: int,
     *,
     spec: Any = None,
-    order: int = 4,
-    cutoff: float = 1e-10,
-    remainder_queue: int = 100,
+    options: ReachOptions | None = None,
     state_clip: tuple[Any, Any] | None = None,
     keep_tms: bool = False,
     t0: int = 0,
-    divergence: float = 1e8,
-    jac_pad: float = 0.02,
-    jac_lookahead: float | None = None,
-    rescale: bool = True,
+    jacobian: ExactJacobian | None = None,
+    **option_kwargs: Any,
 ) -> BatchReachResult:
     """Reachable-set enclosures for B controllers and/or B initial boxes in one vectorised computation.
 
@@ -309,404 +585,17 @@ def reach_batch(
     (B, n, 2). Returns boxes (B, horizon + 1, n, 2); with ``spec`` also sound per-step atom upper bounds
     computed on the Taylor models, the per-step loss and the loss over steps 1..horizon.
 
-    Tuning (every value is sound; see docs/soundness.md §6): ``jac_pad`` pads the box the interval Jacobian
-    is evaluated on (relative to its width) and ``jac_lookahead`` stretches it by that many times the last
-    step's move, so that later steps can reuse it (None: 4 for Jacobians with sin/cos/exp/division, else 0);
-    ``rescale=True`` (the default) applies the cutoff in Flow*'s normalised units (relative to each state's
-    range magnitude), ``False`` absolutely (§6a: otherwise the per-step normalisation is a no-op here).
+    ``options`` (:class:`ReachOptions`) tunes the engine; its fields may also be given as keywords
+    (``order=3``), which replace those of ``options``. ``jacobian`` passes the model's exact derivatives
+    (:class:`ExactJacobian`) instead of differentiating the expressions. Every argument is checked
+    (``ReachError`` naming it). Each element's result is independent of the rest of its batch.
     """
+    opts = _options(options, option_kwargs)
+    cm = compile_model(model, jacobian)
+    inp = check_inputs(cm.n, cm.m, model.eps, K, b, low, high, init_boxes, horizon, t0, state_clip)
+    engine = _Engine(cm, inp, opts, spec, model.state_names, tuple(model.symbols), bool(keep_tms))
     with np.errstate(all="ignore"):
-        return _reach_batch(model, K, b, low, high, init_boxes, horizon, spec=spec, order=order, cutoff=cutoff,
-                            remainder_queue=remainder_queue, state_clip=state_clip, keep_tms=keep_tms, t0=t0,
-                            divergence=divergence, jac_pad=jac_pad, jac_lookahead=jac_lookahead, rescale=rescale)
-
-
-def _reach_batch(model, K, b, low, high, init_boxes, horizon, *, spec, order, cutoff, remainder_queue, state_clip,
-                 keep_tms, t0, divergence, jac_pad, jac_lookahead, rescale) -> BatchReachResult:
-    start = time.perf_counter()
-    cm = compile_model(model)
-    n, m = cm.n, cm.m
-    K = np.asarray(K, dtype=float)
-    b = np.asarray(b, dtype=float)
-    if K.ndim == 3:
-        K = K[None]
-    if b.ndim == 2:
-        b = b[None]
-    if K.ndim != 4 or K.shape[2:] != (m, n):
-        raise ReachError(f"K must have shape (B, H, {m}, {n}) for this model, got {K.shape}")
-    Bn, Hk = K.shape[:2]
-    if b.shape != (Bn, Hk, m):
-        raise ReachError(f"b must have shape {(Bn, Hk, m)} to match K, got {b.shape}")
-    boxes0 = np.asarray(init_boxes, dtype=float)
-    if boxes0.shape == (n, 2):
-        boxes0 = np.broadcast_to(boxes0, (Bn, n, 2))
-    if boxes0.shape[1:] != (n, 2):
-        raise ReachError(f"init_boxes must have shape ({n}, 2) or (B, {n}, 2), got {boxes0.shape}")
-    if boxes0.shape[0] != Bn:
-        if Bn == 1:
-            Bn = boxes0.shape[0]
-            K = np.broadcast_to(K, (Bn,) + K.shape[1:])
-            b = np.broadcast_to(b, (Bn,) + b.shape[1:])
-        else:
-            raise ReachError(f"{boxes0.shape[0]} initial boxes for {Bn} controllers")
-    if np.any(~np.isfinite(boxes0)) or np.any(boxes0[..., 0] > boxes0[..., 1]):
-        raise ReachError("initial boxes must be finite with lo <= hi")
-    if horizon < 0:
-        raise ReachError("horizon must be >= 0")
-    low = np.broadcast_to(np.asarray(low, dtype=float), (m,))
-    high = np.broadcast_to(np.asarray(high, dtype=float), (m,))
-    eps = np.asarray(model.eps, dtype=float)
-    if jac_lookahead is None:  # stretch only Jacobians that are costly to evaluate (intrinsics, divisions)
-        costly = cm.jac is not None and any(op.code in ("sin", "cos", "exp", "recip") for op in cm.jac.ops)
-        jac_lookahead = 4.0 if costly else 0.0
-    Q = max(1, int(remainder_queue))
-    Bs = basis(n, order)
-    N = Bs.N
-    sym_state = tuple(model.symbols[:n])
-    if state_clip is not None:
-        clip_lo = np.broadcast_to(np.asarray(state_clip[0], dtype=float), (n,))
-        clip_hi = np.broadcast_to(np.asarray(state_clip[1], dtype=float), (n,))
-
-    # ---- spec preparation
-    if spec is not None and tuple(getattr(spec, "names", model.state_names)) != tuple(model.state_names):
-        raise ReachError(
-            f"the spec is over the variables {tuple(spec.names)} but the model's states are "
-            f"{tuple(model.state_names)}: parse the spec with the model's state names, in order"
-        )
-    atoms = list(spec.atoms) if spec is not None else []
-    lin_idx = [i for i, a in enumerate(atoms) if a.linear]
-    poly_idx = [i for i, a in enumerate(atoms) if not a.linear]
-    if lin_idx:
-        Am, Ar, c_hi = _linear_atom_tables(tuple((tuple(atoms[i].coeffs_exact), atoms[i].const_exact)
-                                                for i in lin_idx))
-        ar_any = bool(np.any(Ar))
-    poly_progs = [_compile_atom(atoms[i].expr, sym_state) for i in poly_idx]
-    use_jit = jit.enabled()
-    if use_jit:
-        enc = jit.encode_program(cm.f)
-        tabs = jit.basis_tables(Bs)
-        Ar_j = np.ascontiguousarray(Ar, dtype=float) if lin_idx else np.zeros((0, n))
-        c_hi_j = np.ascontiguousarray(c_hi, dtype=float) if lin_idx else np.zeros(0)
-        ar_any = bool(lin_idx) and ar_any
-        eps_vec = np.ascontiguousarray(np.broadcast_to(eps, (n,)), dtype=float)
-    atom_upper = np.full((Bn, horizon + 1, len(atoms)), np.inf) if atoms else None
-
-    # ---- initial state: x = c + r z
-    center = boxes0[..., 0] * 0.5 + boxes0[..., 1] * 0.5
-    half = np.maximum(boxes0[..., 1] - center, center - boxes0[..., 0])
-    # a difference rounds to 0 only when it is exactly 0 (gradual underflow): then the side is the point
-    # c itself and its scale is 0 (no subnormal coefficients, which are slow in hardware)
-    scale = np.where(half == 0.0, 0.0, next_up(half))
-    p = np.zeros((Bn, n, N))
-    p[:, :, 0] = center
-    if order >= 1:
-        p[:, np.arange(n), Bs.linear_index] = scale
-    # the symbolic remainder: block i = columns [i n, (i+1) n), a ring buffer of Q blocks; two buffers
-    # are swapped every step (G_{t+1} = [Phi G_t, diag(r)] is written into the other one)
-    G = np.zeros((Bn, n, Q * n))
-    G_other = np.zeros((Bn, n, Q * n))
-    diag = np.arange(n)
-    g = np.zeros((Bn, n))  # upper bound of sum |G| per row (box radius of the symbolic remainder)
-    out = np.full((Bn, horizon + 1, n, 2), np.nan)
-    out[:, 0] = boxes0
-    status = [OK] * Bn
-    failed: list[int | None] = [None] * Bn
-    alive = np.ones(Bn, dtype=bool)
-    tms: list[list[StepTM]] | None = [[] for _ in range(Bn)] if keep_tms else None
-    gn = gamma(n + 1)
-    gm = gamma(m + 1)
-    n_lin = len(lin_idx)
-
-    # controller index per step; a new controller only where K or b changes (constant gains are common)
-    kidx = np.minimum(t0 + np.arange(max(horizon, 1)), Hk - 1)
-    same = np.zeros(len(kidx), dtype=bool)
-    if len(kidx) > 1:
-        a_, b_ = kidx[1:], kidx[:-1]
-        same[1:] = (a_ == b_) | (np.all(K[:, a_] == K[:, b_], axis=(0, 2, 3)) & np.all(b[:, a_] == b[:, b_], axis=(0, 2)))
-
-    if use_jit:  # all steps' rows, |rows| and offsets at once, each step's slice contiguous for the kernels
-        Kst = np.moveaxis(K[:, kidx], 1, 0)  # (steps, B, m, n)
-        M_steps = np.ascontiguousarray(Kst if not n_lin else np.concatenate(
-            [np.broadcast_to(Am, (len(kidx), Bn, n_lin, n)), Kst], axis=2))
-        aM_steps = np.abs(M_steps)
-        b_steps = np.ascontiguousarray(np.moveaxis(b[:, kidx], 1, 0))  # (steps, B, m)
-
-    def rows_matrix(t: int) -> np.ndarray:
-        """(B, n_lin + m, n): the linear atoms' coefficients over the controller gains of step t."""
-        if use_jit:
-            return M_steps[t]
-        Kt = K[:, kidx[min(t, len(kidx) - 1)]]
-        if not n_lin:
-            return Kt
-        return np.concatenate([np.broadcast_to(Am, (Bn, n_lin, n)), Kt], axis=1)
-
-    def keep(p: np.ndarray, g: np.ndarray) -> None:
-        if tms is not None:
-            for i in range(Bn):
-                tms[i].append(StepTM(p[i].copy(), g[i].copy(), Bs.exponents, center[i], scale[i]))
-
-    def observe_np(t: int, p: np.ndarray, G: np.ndarray, used: int, g: np.ndarray, M: np.ndarray, aM: np.ndarray,
-                   box: tuple | None):
-        """Range and box of the set p + G e, the linear atoms' bounds and the controller's TM for step t.
-
-        One product ``M p`` gives the linear atoms ``a_m . p`` and ``K_t p``; one ``poly_bounds3`` bounds them
-        together with p; one ``M G`` gives the atoms' and the controller's share of the symbolic part."""
-        nr = M.shape[1]
-        if nr:
-            Z = np.matmul(M, p)  # (B, nr, N)
-            if N <= 64:  # small arrays: one call on the stacked rows is cheaper
-                b3 = Bs.poly_bounds3(np.concatenate([p, Z], axis=1))
-                bz = b3[:, n:]
-            else:  # large ones: no big temporary
-                b3 = Bs.poly_bounds3(p)
-                bz = Bs.poly_bounds3(Z)
-            # rounding of M p and of M G (dot products of n terms), |M| (sum|p| and g) in one product
-            sg = np.empty((Bn, n, 2))
-            sg[:, :, 0] = b3[:, :n, 2]
-            sg[:, :, 1] = g
-            e2 = gn * np.matmul(aM, sg)  # (B, nr, 2)
-            if used:
-                MG = _sum(np.abs(np.matmul(M, G[:, :, :used])), -1)  # (B, nr)
-            else:
-                MG = 0.0
-        else:
-            b3 = Bs.poly_bounds3(p)
-        prange = Bs.range_from(p[:, :, 0], b3[:, :n], zero_rad)
-        R = Interval._raw(next_down(prange.lo - g), next_up(prange.hi + g))
-        lo, hi = (R.lo, R.hi) if box is None else box
-        big = ~(np.maximum(-lo, hi).max(axis=1) <= divergence)
-        if n_lin:
-            tot = bz[:, :n_lin, 1] + e2[:, :n_lin, 0] + e2[:, :n_lin, 1]
-            tot = tot + MG[:, :n_lin] if used else tot
-            if ar_any:  # inexact atom coefficients: |(a - a_m) s| <= a_r |s|
-                tot = tot + np.maximum(np.abs(lo), np.abs(hi)) @ Ar.T
-            vals = next_up(next_up(Z[:, :n_lin, 0] + Bs.up(tot)) + c_hi)
-        else:
-            vals = None
-        ctl = None
-        if m and t < horizon:
-            bt = b[:, kidx[t]]
-            vc = Z[:, n_lin:].copy()
-            vc[:, :, 0] += bt
-            c0 = vc[:, :, 0]
-            vrad = Bs.up(e2[:, n_lin:, 0] + U * np.abs(c0))
-            bv = bz[:, n_lin:]
-            # the controller over the whole set: K (p + G e) + b, |K G e| <= sum |fl(K G)| + gn |K| g
-            kg = e2[:, n_lin:, 1] + MG[:, n_lin:] if used else e2[:, n_lin:, 1]
-            V = Bs.range_from(c0, bv, vrad + kg)  # contains the range of v = K p + b (vrad alone)
-            Ub = Interval._raw(np.minimum(np.maximum(V.lo, low), high), np.minimum(np.maximum(V.hi, low), high))
-            inside = (V.lo >= low) & (V.hi <= high)
-            all_inside = bool(_all(inside))
-            code = None if all_inside else (inside.astype(np.int8) + 2 * ((V.hi <= low) | (V.lo >= high)))
-            ctl = (TM(vc, vrad), bv, V, Ub, inside, code, all_inside)
-        return R, lo, hi, big, vals, ctl
-
-    def observe_jit(t: int, p: np.ndarray, G: np.ndarray, used: int, g: np.ndarray, M: np.ndarray, aM: np.ndarray,
-                    box: tuple | None):
-        """``observe_np`` in one compiled kernel (velm.reach.jit.observe)."""
-        has_ctl = bool(m and t < horizon)
-        bt = b_steps[min(t, len(kidx) - 1)] if m else zero_ur
-        box_lo, box_hi = (np.ascontiguousarray(box[0], dtype=float), np.ascontiguousarray(box[1], dtype=float)) \
-            if box is not None else (zero_rad, zero_rad)
-        Rlo, Rhi, lo, hi, big, vals, vc, vrad, Vlo, Vhi, bv, Ulo, Uhi, inside, code, all_inside = jit.observe(
-            p, G, used, g, M, aM, n_lin, gn, Ar_j, ar_any, c_hi_j, bt, has_ctl, box_lo, box_hi, box is not None,
-            low_c, high_c, float(divergence), tabs[4], tabs[8], tabs[9])
-        ctl = None
-        if has_ctl:
-            ctl = (TM(vc, vrad), bv, Interval._raw(Vlo, Vhi), Interval._raw(Ulo, Uhi), inside,
-                   None if all_inside else code, all_inside)
-        return Interval._raw(Rlo, Rhi), lo, hi, big, (vals if n_lin else None), ctl
-
-    def observe(t: int, p: np.ndarray, G: np.ndarray, used: int, g: np.ndarray, M: np.ndarray, aM: np.ndarray,
-                box: tuple | None):
-        """The box R of the set p + G e (lo, hi: ``box`` where given), the divergence mask, the atom bounds of
-        step t (into ``atom_upper``) and the controller's TM for step t with its saturation pattern."""
-        R, lo, hi, big, vals, ctl = (observe_jit if use_jit else observe_np)(t, p, G, used, g, M, aM, box)
-        if atoms:
-            if poly_idx:
-                allv = np.full((Bn, len(atoms)), np.inf)
-                if n_lin:
-                    allv[:, lin_idx] = vals
-                for j, prog in zip(poly_idx, poly_progs):
-                    ins = [TM(p[:, i], g[:, i]) for i in range(n)]
-                    (res,), _ = run_tm(prog, Bs, ins, (Bn,))
-                    allv[:, j] = Bs.range(res).hi
-                vals = allv
-            if not _all(alive):
-                vals = np.where(alive[:, None], vals, np.inf)
-            atom_upper[:, t] = vals
-        return R, lo, hi, big, ctl
-
-    Jlo = np.broadcast_to(cm.const_jac_lo, (Bn, n, n + m)).copy()  # dynamic entries overwritten each step
-    Jhi = np.broadcast_to(cm.const_jac_hi, (Bn, n, n + m)).copy()
-    zero_rad = np.zeros((Bn, n))
-    zero_u, zero_ur = np.zeros((Bn, 0, N)), np.zeros((Bn, 0))
-    zero_code = np.zeros((Bn, m), dtype=np.int8)
-    low_c, high_c = np.ascontiguousarray(low, dtype=float), np.ascontiguousarray(high, dtype=float)
-    clip_lo_c = np.ascontiguousarray(clip_lo, dtype=float) if state_clip is not None else zero_rad[0]
-    clip_hi_c = np.ascontiguousarray(clip_hi, dtype=float) if state_clip is not None else zero_rad[0]
-    jac_region = None
-    n_jac = 0
-    jac_version = 0
-    phi_key = phi_code = None
-    R_prev = U_prev = None
-    M = rows_matrix(0)
-    aM = aM_steps[0] if use_jit else np.abs(M)
-    R, _, _, _, ctl = observe(0, p, G, 0, g, M, aM, (boxes0[..., 0], boxes0[..., 1]))
-    keep(p, g)
-
-    for t in range(horizon):
-        kt = kidx[t]
-        Kt = K[:, kt]
-        # -------- controller on the polynomial part: v = K p + b, u = clip(v)
-        if m:
-            v, bv, V, Ub, inside, code, all_inside = ctl
-            if all_inside:  # then also the range of v is inside
-                u = v
-            else:
-                u = Bs.clip(v, low, high, rng=Bs.range_from(v.coef[:, :, 0], bv, v.rad))
-        # -------- f on the polynomial part, then the cutoff (with ``rescale`` Flow*'s x = c0 + S r: the
-        # cutoff applies to the coefficients of r = (x - c0) / S)
-        if use_jit:
-            uc, ur = (np.ascontiguousarray(u.coef), np.ascontiguousarray(u.rad)) if m else (zero_u, zero_ur)
-            qc, qr, bad, qlo, qhi = jit.run_program(*enc, p, zero_rad, uc, ur, *tabs, float(cutoff), bool(rescale))
-        else:
-            if m:
-                ic = np.concatenate([p, u.coef], axis=1)
-                ir = np.concatenate([zero_rad, u.rad], axis=1)
-            else:
-                ic, ir = p, zero_rad
-            qc, qr, bad = run_tm_stacked(cm.f, Bs, ic, ir)
-            if rescale:
-                bq = Bs.poly_bounds3(qc)
-                thr = cutoff * np.maximum(bq[..., 0], bq[..., 1])
-                qtm = Bs.sweep(TM(qc, qr), thr[..., None])
-            else:
-                qtm = Bs.sweep(TM(qc, qr), cutoff)
-            qc, qr = qtm.coef, qtm.rad
-        # -------- slopes over the whole step set
-        if not m:
-            Ub, all_inside, code = Interval._raw(np.zeros((Bn, 0)), np.zeros((Bn, 0))), True, None
-        if cm.jac is not None:
-            # interval Jacobians over a padded region, reused while the step sets stay inside it
-            if jac_region is None or not _inside(R, Ub, jac_region, m):
-                sR = sU = None
-                if jac_lookahead > 0 and R_prev is not None:  # stretch along the last step's moves
-                    sR = _stretch(R, R_prev, jac_lookahead, JAC_STRETCH_MAX)
-                    if m:
-                        sU = _stretch(Ub, U_prev, jac_lookahead, JAC_STRETCH_MAX)
-                jac_region, jbad = _eval_jacobian(cm, R, Ub, low, high, Jlo, Jhi, jac_pad, sR, sU, use_jit)
-                bad = bad | jbad
-                jac_version += 1
-                n_jac += 1
-            R_prev, U_prev = R, Ub
-        key = (jac_version, kt if t == 0 or not same[t] else phi_key[1], all_inside)
-        refresh = phi_key is None or key != phi_key or (code is not None and not np.array_equal(code, phi_code))
-        if refresh and use_jit:
-            Phi, JrP, phi_bad = jit.phi_update(Jlo, Jhi, np.ascontiguousarray(Kt), zero_code if code is None else code,
-                                               all_inside, n, gm, gn, tabs[8], tabs[9])
-        elif refresh:
-            Jm_all = Jlo * 0.5 + Jhi * 0.5
-            Jr_all = np.nextafter(np.maximum(Jhi - Jm_all, Jm_all - Jlo), np.inf)
-            Jxm, Jxr = Jm_all[:, :, :n], Jr_all[:, :, :n]
-            if m:
-                Jum, Jur = Jm_all[:, :, n:], Jr_all[:, :, n:]
-                aK = np.abs(Kt)
-                if all_inside:  # Lambda = I exactly
-                    Cm = Jum @ Kt
-                    Cr = Jur @ aK + gm * (np.abs(Jum) @ aK)
-                else:
-                    lam_m = np.where(inside, 1.0, np.where(code == 2, 0.0, 0.5))
-                    lam_r = np.where(code > 0, 0.0, 0.5)
-                    LKm = lam_m[:, :, None] * Kt  # exact: lam in {0, 0.5, 1}
-                    LKr = lam_r[:, :, None] * aK
-                    Cm = Jum @ LKm
-                    aJum, aLKm = np.abs(Jum), np.abs(LKm)
-                    Cr = aJum @ LKr + Jur @ aLKm + Jur @ LKr + gm * (aJum @ aLKm)
-                Phi = Jxm + Cm
-                Jr = Bs.up(Jxr + Cr + U * np.abs(Phi))
-            else:
-                Phi, Jr = Jxm, Jxr
-            # r gets Jr g (the slopes' radius) and gn |Phi| g (rounding of Phi G): one matrix
-            JrP = Bs.up(Jr + gn * np.abs(Phi))
-            phi_bad = ~np.isfinite(_sum(Phi.reshape(Bn, -1), 1) + _sum(JrP.reshape(Bn, -1), 1))
-        if refresh:
-            phi_key, phi_code = key, code
-        # -------- symbolic remainder update
-        w = t % Q
-        used = min(t + 1, Q) * n
-        ws = slice(w * n, (w + 1) * n)
-        Gn = G_other
-        if use_jit:
-            gnew, leave = jit.remainder_update(Phi, JrP, G, Gn, t, Q, qr, g, eps_vec, qlo, qhi, clip_lo_c, clip_hi_c,
-                                               state_clip is not None, tabs[8], tabs[9])
-        else:
-            if t:
-                prev = min(t, Q) * n
-                np.matmul(Phi, G[:, :, :prev], out=Gn[:, :, :prev])
-            rnew = qr + _matvec_up(JrP, g, Bs) + eps
-            if t >= Q:  # the oldest block is boxed into the new one
-                rnew = rnew + _sum(np.abs(Gn[:, :, ws]), -1)
-            rnew = Bs.up(rnew)
-            Gn[:, :, ws] = 0.0
-            Gn[:, diag, w * n + diag] = rnew
-            gnew = Bs.up(_sum(np.abs(Gn[:, :, :used]), -1))
-        # -------- state clip
-        if state_clip is not None:
-            if not use_jit:
-                qrange = Bs.range(TM(qc, np.zeros((Bn, n))))
-                leave = np.any((next_down(qrange.lo - gnew) < clip_lo) | (next_up(qrange.hi + gnew) > clip_hi),
-                               axis=1)
-            if _any(leave):
-                ct = Bs.clip(TM(qc, gnew), clip_lo, clip_hi)
-                qc = np.where(leave[:, None, None], ct.coef, qc)
-                li = np.nonzero(leave)[0]
-                Gn[li] = 0.0
-                Gn[li[:, None], diag[None, :], w * n + diag[None, :]] = ct.rad[li]
-                gnew = np.where(leave[:, None], Bs.up(ct.rad), gnew)
-        G_other = G
-        p, G, g = qc, Gn, gnew
-        # -------- box, atoms, next controller; status
-        if t + 1 < horizon and not same[t + 1]:
-            M = rows_matrix(t + 1)
-            aM = aM_steps[t + 1] if use_jit else np.abs(M)
-        # big: NaN, inf or beyond ``divergence`` (lo <= hi, so max(|lo|, |hi|) = max(-lo, hi))
-        R, lo, hi, big, ctl = observe(t + 1, p, G, used, g, M, aM, None)
-        newly = alive & (bad | big | phi_bad)
-        if _any(newly):
-            for i in np.nonzero(newly)[0]:
-                status[i] = DENOM if bad[i] else DIVERGED
-                failed[i] = t + 1
-                log.debug("reach: element %d %s at step %d", i, status[i], t + 1)
-            alive &= ~newly
-            dead = ~alive
-            p = np.where(dead[:, None, None], 0.0, p)
-            G[dead] = 0.0
-            g = np.where(dead[:, None], 0.0, g)
-            lo = np.where(dead[:, None], -np.inf, lo)
-            hi = np.where(dead[:, None], np.inf, hi)
-            R, _, _, _, ctl = observe(t + 1, p, G, used, g, M, aM, (lo, hi))
-        out[:, t + 1, :, 0] = lo
-        out[:, t + 1, :, 1] = hi
-        keep(p, g)
-        if not _any(alive):
-            out[:, t + 2:, :, 0] = -np.inf
-            out[:, t + 2:, :, 1] = np.inf
-            break
-
-    loss = step_loss = None
-    if atoms:
-        step_loss = np.asarray(spec.combine(atom_upper), dtype=float)
-        if horizon >= 1:
-            loss = np.max(step_loss[:, 1:], axis=1)
-        else:
-            loss = np.zeros(Bn)
-        loss = np.where(np.array([s == OK for s in status]), loss, np.inf)
-    log.debug("reach: %d Jacobian evaluations over %d steps", n_jac, horizon)
-    return BatchReachResult(
-        boxes=out, status=status, failed_step=failed, seconds=time.perf_counter() - start,
-        loss=loss, step_loss=step_loss, atom_upper=atom_upper, tms=tms,
-    )
+        return engine.run()
 
 
 def reach(
@@ -716,16 +605,13 @@ def reach(
     horizon: int,
     *,
     spec: Any = None,
-    order: int = 4,
-    cutoff: float = 1e-10,
-    remainder_queue: int = 100,
+    options: ReachOptions | None = None,
     state_clip: tuple[Any, Any] | None = None,
     keep_tms: bool = False,
     t0: int = 0,
     split: int | None = None,
-    divergence: float = 1e8,
-    jac_lookahead: float | None = None,
-    rescale: bool = True,
+    jacobian: ExactJacobian | None = None,
+    **option_kwargs: Any,
 ) -> ReachResult:
     """Reachable-set enclosure of one closed loop (see :func:`reach_batch`).
 
@@ -734,16 +620,18 @@ def reach(
     as one batch; boxes are then the hulls, atom bounds the maxima over the sub-boxes.
     """
     start = time.perf_counter()
-    opts = dict(spec=spec, order=order, cutoff=cutoff, remainder_queue=remainder_queue, state_clip=state_clip,
-                t0=t0, divergence=divergence, jac_lookahead=jac_lookahead, rescale=rescale)
+    opts = _options(options, option_kwargs)
+    if split is not None and (isinstance(split, bool) or not isinstance(split, int) or split < 1):
+        raise ReachError(f"split must be a positive integer or None, got {split!r}")
+    common = dict(spec=spec, options=opts, state_clip=state_clip, t0=t0, jacobian=jacobian)
     K = np.asarray(controller.K)[None]
     b = np.asarray(controller.b)[None]
-    res = reach_batch(model, K, b, controller.low, controller.high, init_box, horizon, keep_tms=keep_tms, **opts)
+    res = reach_batch(model, K, b, controller.low, controller.high, init_box, horizon, keep_tms=keep_tms, **common)
     one = res.item(0)
-    inconclusive = spec is not None and ((one.status == OK and one.loss > 0) or one.status == DIVERGED)
+    inconclusive = spec is not None and ((one.status == Status.OK and one.loss > 0) or one.status == Status.DIVERGED)
     if split is not None and split > 1 and inconclusive:
         parts = split_box(init_box, split)
-        sub = reach_batch(model, K, b, controller.low, controller.high, parts, horizon, **opts)
+        sub = reach_batch(model, K, b, controller.low, controller.high, parts, horizon, **common)
         one = _merge(sub, spec)
         one.parts = len(parts)
     one.seconds = time.perf_counter() - start
@@ -752,12 +640,12 @@ def reach(
 
 def _merge(sub: BatchReachResult, spec: Any) -> ReachResult:
     boxes = np.stack([sub.boxes[:, :, :, 0].min(axis=0), sub.boxes[:, :, :, 1].max(axis=0)], axis=-1)
-    bad = [s for s in sub.status if s != OK]
+    bad = [s for s in sub.status if s != Status.OK]
     steps = [f for f in sub.failed_step if f is not None]
     atom_upper = sub.atom_upper.max(axis=0)
     step_loss = np.asarray(spec.combine(atom_upper), dtype=float)
     loss = float(np.max(step_loss[1:])) if len(step_loss) > 1 else 0.0
-    status = bad[0] if bad else OK
+    status = bad[0] if bad else Status.OK
     if bad:
         loss = np.inf
     return ReachResult(boxes=boxes, status=status, failed_step=min(steps) if steps else None,

@@ -1,81 +1,60 @@
-"""Compiled kernels (numba) for the hot loop of the reachability engine.
+"""The compiled kernels (numba) of the reachability engine: the one implementation of every bound.
 
-The numpy code of :mod:`velm.reach.tm`, :mod:`velm.reach.program` and :mod:`velm.reach.engine` spends most of
-its time in the Python-level overhead of small array operations (a step of pendulum with 21 controllers
-is ~150 numpy calls on arrays of a few hundred numbers). These kernels compute *the same bounds* - every
-coefficient in round-to-nearest, every error term as the numpy code bounds it (docs/soundness.md §2-§5) -
-in a few compiled loops per step:
+Each kernel computes its coefficients in round-to-nearest and adds every error term of docs/soundness.md
+§4-§7 with the constants of :mod:`velm.rounding`, for each batch element on its own:
 
-* :func:`run_program` runs a compiled TM program (all ops, the linear head and the coefficient cutoff) for a
-  whole batch in one call, element by element;
-* :func:`observe` computes the range of the step set, the bounds of the linear atoms and the controller's
-  Taylor model (the numpy ``observe`` of the engine);
-* :func:`remainder_update` advances the symbolic remainder queue.
+* :func:`run_program` runs a compiled TM program (all ops: sums, products, powers, scaled terms, sin/cos
+  paired, exp, 1/x; the exact-rational linear head and the coefficient cutoff) on a batch;
+* :func:`observe` computes the box of the step set p + G e, the bounds of the linear atoms and the
+  controller's Taylor model with its saturation pattern;
+* :func:`saturate` encloses clip(v, low, high) of Taylor models (the controller's saturation, the state clip);
+* :func:`tm_range` encloses the range of Taylor models;
+* :func:`phi_update` forms the slope matrices Phi and their radius;
+* :func:`remainder_update` advances the symbolic remainder queue;
+* :func:`run_interval_program` runs a compiled program on intervals (the interval Jacobian).
 
-Differences to the numpy code, all sound and all per batch element: the expansion order of an intrinsic and
-the choice of the refined Lagrange bound of sin/cos are made for each element instead of for the batch
-maximum (so an element's enclosure no longer depends on the others in its batch); the cutoff's remainder
-is widened only for the Taylor models that had a coefficient swept. The transcendental functions are the
-C library's (glibc: < 1 ulp), inside the same 16-ulp margin as numpy's (assumption 2 of soundness.md).
-numba compiles without ``fastmath``: IEEE-754 round-to-nearest, no reassociation; a fused multiply-add
-LLVM may form rounds once instead of twice, which every a-priori bound used here also covers.
-
-Set ``VELM_JIT=0`` to run the numpy code instead (it is also used when numba is not installed).
+Every choice a kernel makes (the expansion order of an intrinsic, the refined Lagrange bound of wide sin/cos
+arguments, whether a cutoff swept something) is made per element from that element's numbers only. The
+transcendental functions are the C library's (glibc: < 1 ulp), inside the margin of assumption 2
+(:data:`velm.rounding.LIBM_ULPS`). numba compiles without ``fastmath``: IEEE-754 round-to-nearest, no
+reassociation; a fused multiply-add LLVM may form rounds once instead of twice, which every a-priori bound
+used here also covers. The kernels are tested against arb (tests/test_tm.py, tests/test_reach_jit.py) and,
+one-sidedly, against the numpy reference of the same bounds (tests/reference_tm.py).
 """
 
 from __future__ import annotations
 
 import math
-import os
 
 import numpy as np
+from numba import njit
 
-from velm.reach.program import Program, _head_tables
-from velm.reach.tm import SERIES_TOL, Basis
+from velm.reach.program import Program, head_tables
+from velm.reach.tm import SERIES_TOL
 from velm.rounding import GAMMA_SLACK, LIBM_REL, PHASE_SLACK, POW_REL, TINY, TRIG_MAX, U, ops_factor
+
+__all__ = ["encode_program", "run_program", "observe", "saturate", "tm_range", "phi_update", "remainder_update",
+           "run_interval_program"]
 
 _REL, _TINY, _TRIG_MAX = LIBM_REL, TINY, TRIG_MAX
 _LAGRANGE_F = ops_factor(4)  # dmag * fmag^(k+1) / (k+1)! and the product with it
 _RECIP_LAG_F = ops_factor(2)  # fmag^(k+1) * dmag^(k+2)
 
-try:  # pragma: no cover - exercised by the import itself
-    from numba import njit
-
-    HAVE_NUMBA = True
-except ImportError:  # pragma: no cover - numba is a dependency; this keeps velm usable without it
-    HAVE_NUMBA = False
-
-    def njit(*args, **kwargs):  # type: ignore[no-redef]
-        def wrap(fn):
-            return fn
-
-        return wrap(args[0]) if args and callable(args[0]) else wrap
-
-
-__all__ = ["enabled", "HAVE_NUMBA", "encode_program", "basis_tables", "run_program", "observe", "phi_update", "remainder_update"]
-
 # op codes of the encoded program
 IN, CONST, ADD, ADDC, MUL, SCALE, POW, RECIP, SIN, COS, EXP = range(11)
 _CODES = {"in": IN, "const": CONST, "add": ADD, "addc": ADDC, "mul": MUL, "scale": SCALE, "pow": POW,
           "recip": RECIP, "sin": SIN, "cos": COS, "exp": EXP}
-_INF = np.inf
 _TWO_OVER_PI = 2.0 / math.pi
-
-
-def enabled() -> bool:
-    """Whether the engine uses the compiled kernels (numba installed and ``VELM_JIT`` not "0")."""
-    return HAVE_NUMBA and os.environ.get("VELM_JIT", "1") != "0"
 
 
 # ------------------------------------------------------------------------------------------- encoding
 def encode_program(prog: Program) -> tuple:
     """Flat arrays of a program (cached on it): for a ``linear_head`` program the arguments of
     :func:`run_program`, else those of :func:`run_interval_program`. Multi-argument sums and products become chains
-    of two-argument ops in the order the numpy executor applies them; sin and cos of the same argument are
-    paired (``partner``) so that they share the powers of the argument, as in the numpy code."""
-    hit = getattr(prog, "_jit", None)
-    if hit is not None:
-        return hit
+    of two-argument ops, left to right; sin and cos of the same argument are paired (``partner``) so that they
+    share the powers of the argument."""
+    if prog.encoded is not None:
+        return prog.encoded
     codes, a0, a1, ns, mids, rads, ivlo, ivhi = [], [], [], [], [], [], [], []
     where: list[int] = []  # original op index -> register
 
@@ -122,32 +101,16 @@ def encode_program(prog: Program) -> tuple:
     if prog.rest is None:  # a plain program (run on intervals): ops, constants' endpoints, outputs
         enc = base + (np.array(ivlo, dtype=float), np.array(ivhi, dtype=float),
                       np.array([where[o] for o in prog.outputs], dtype=np.int64))
-        prog._jit = enc
+        prog.encoded = enc
         return enc
     rest = np.array([where[r] if r >= 0 else -1 for r in prog.rest], dtype=np.int64)
-    tab = _head_tables(prog)
+    tab = head_tables(prog)
     enc = base + (np.array(mids, dtype=float), np.array(rads, dtype=float), partner,
            np.ascontiguousarray(prog.lin_mid, dtype=float), np.ascontiguousarray(tab["A_sum"], dtype=float),
            np.ascontiguousarray(tab["A_rad"], dtype=float), np.ascontiguousarray(prog.const_mid, dtype=float),
            np.ascontiguousarray(prog.const_rad, dtype=float), rest)
-    prog._jit = enc
+    prog.encoded = enc
     return enc
-
-
-def basis_tables(B: Basis) -> tuple:
-    """The monomial tables a kernel needs (cached on the basis): degrees, the kept pairs (i, j) -> t of a
-    product, the odd-monomial mask, factorials, and the scalars k, g_mul, upf, eta."""
-    hit = getattr(B, "_jit", None)
-    if hit is None:
-        tt = np.empty(len(B.pi), dtype=np.int64)
-        for t in range(B.N):
-            tt[B.starts[t]: (B.starts[t + 1] if t + 1 < B.N else len(B.pi))] = t
-        hit = (np.ascontiguousarray(B.deg, dtype=np.int64), np.ascontiguousarray(B.pi, dtype=np.int64),
-               np.ascontiguousarray(B.pj, dtype=np.int64), tt, np.ascontiguousarray(B.oddf, dtype=float),
-               np.array([float(math.factorial(j)) for j in range(B.k + 2)]),
-               int(B.k), float(B.g_mul), float(B.upf), float(B.eta))
-        B._jit = hit
-    return hit
 
 
 # ------------------------------------------------------------------------------------------- scalar helpers
@@ -158,7 +121,8 @@ def _up(x, upf, eta):
 
 @njit(cache=True)
 def _bounds3(c, oddf):
-    """(down, up, sum |c|) in round-to-nearest (not yet made upper bounds): see ``Basis.poly_bounds3``."""
+    """(down, up, sum |c|) in round-to-nearest (not yet made upper bounds) with p(z) in [c0 - down, c0 + up]:
+    monomials with only even exponents lie in [0, 1], the others in [-1, 1] (soundness.md §4)."""
     d = 0.0
     u = 0.0
     s = 0.0
@@ -222,7 +186,8 @@ def _pow_up(x, n):
 
 @njit(cache=True)
 def _order(q, k):
-    """The expansion order (see ``Basis._order``) for one element."""
+    """The expansion order j <= k at which the next term ~ q^(j+1) drops below SERIES_TOL (any order is sound:
+    its own Lagrange remainder is added; this only saves products)."""
     if not (q < 1.0):
         return k
     if q == 0.0:
@@ -242,7 +207,8 @@ def _mul_coef(a, b, out, pi, pj, tt):
 
 @njit(cache=True)
 def _mul(a, ar, b, br, out, deg, pi, pj, tt, K, g_mul, upf, eta):
-    """out = coefficients of a * b; returns the remainder radius (see ``Basis.mul``). out must not alias a, b."""
+    """out = coefficients of a * b; returns the remainder radius: the dropped pairs sum_{d1+d2>k} A_d1 B_d2
+    (degree masses), the rounding g_mul sa sb and the cross terms sa rb + ra (sb + rb). out must not alias a, b."""
     _mul_coef(a, b, out, pi, pj, tt)
     A = np.zeros(K + 1)
     Bm = np.zeros(K + 1)
@@ -265,8 +231,12 @@ def _mul(a, ar, b, br, out, deg, pi, pj, tt, K, g_mul, upf, eta):
 
 @njit(cache=True)
 def _series(F, Frad, mid, rad, lag, kk, out, deg, pi, pj, tt, K, g_mul, upf, eta):
-    """out = sum_{j=1..kk} mid_j F^j with out[0] = mid_0; returns the remainder (see ``Basis._series`` and
-    ``Basis.power_table``). F has no constant term."""
+    """out = sum_{j=1..kk} (mid_j +- rad_j) F^j + (mid_0 +- rad_0) + [-lag, lag]; returns the remainder.
+
+    The powers F^j = F^(j-1) F are products as in :func:`_mul` with the F side prepared once: the weights
+    Vb_i = (mass of F's degrees that drop with monomial i) + g_mul sb + rb give the dropped pairs, the rounding
+    and the cross term sa rb of each product in one sum, and r_j = |F^(j-1)| . Vb + r_(j-1) (sb + rb). The
+    series dot product adds gamma_(kk+1) sum |mid_j| S_j. F has no constant term."""
     N = F.shape[0]
     P = np.empty((kk, N))
     P[0, :] = F
@@ -343,8 +313,9 @@ def _range_of(c, rad, oddf, upf, eta):
 
 @njit(cache=True)
 def _sin_cos(a, ar, out_s, out_c, want_s, want_c, deg, pi, pj, tt, oddf, fact, K, g_mul, upf, eta):
-    """sin and/or cos of the TM (a, ar) by expansion at its constant term (see ``Basis.sin_cos``); returns
-    the two remainder radii."""
+    """sin and/or cos of the TM (a, ar) by Taylor expansion at its constant term c0; returns the two
+    remainder radii. Coefficients sin^(j)(c0)/j! enclosed per assumption 2, the Lagrange remainder with
+    |sin^(kk+1)| <= 1 (or, for arguments of magnitude >= 0.25, the interval bound over the TM's range)."""
     c0 = a[0]
     F = a.copy()
     F[0] = 0.0
@@ -418,7 +389,9 @@ def _exp(a, ar, out, deg, pi, pj, tt, oddf, fact, K, g_mul, upf, eta):
 
 @njit(cache=True)
 def _reciprocal(a, ar, out, deg, pi, pj, tt, oddf, fact, K, g_mul, upf, eta):
-    """1/t (see ``Basis.reciprocal``); returns (radius, bad) with bad where the range may contain 0."""
+    """1/t by expansion at c0 (coefficients (-1)^j c0^-(j+1) from repeated products of fl(1/c0), relative error
+    2 gamma_(2j+4); Lagrange remainder S^(kk+1) / mig^(kk+2)); returns (radius, bad) with bad where the
+    range may contain 0 (the output is then meaningless)."""
     N = a.shape[0]
     lo, hi = _range_of(a, ar, oddf, upf, eta)
     bad = (lo <= 0.0 and hi >= 0.0) or not (abs(lo) < np.inf and abs(hi) < np.inf)
@@ -516,7 +489,7 @@ def run_program(codes, a0, a1, ns, mids, rads, partner, lin_mid, A_sum, A_rad, c
                 y = a1[i]
                 regr[i] = _mul(regc[x], regr[x], regc[y], regr[y], regc[i], deg, pi, pj, tt, K, g_mul, upf, eta)
             elif c == POW:
-                # square and multiply, as ``Basis.ipow``
+                # square and multiply
                 e = ns[i]
                 have = False
                 base = regc[x].copy()
@@ -613,11 +586,16 @@ def run_program(codes, a0, a1, ns, mids, rads, partner, lin_mid, A_sum, A_rad, c
 # ------------------------------------------------------------------------------------------- engine steps
 @njit(cache=True)
 def observe(p, G, used, g, M, aM, n_lin, gn, Ar, ar_any, c_hi, bt, has_ctl, box_lo, box_hi, use_box,
-            low, high, divergence, oddf, upf, eta):
-    """The box of p + G e, the linear atoms' bounds and the controller's TM and its saturation pattern (see
-    the engine's numpy ``observe_np``). Returns Rlo, Rhi (the box from the TM), lo, hi (``box`` where given),
-    big (B,) (NaN, inf or beyond ``divergence``), vals (B, n_lin), vc (B, m, N), vrad, Vlo, Vhi (B, m), bv
-    (B, m, 3), the clipped range Ulo, Uhi, inside, code (1 inside, 2 saturated, 0 partly) and all_inside."""
+            low, high, divergence, oddf, upf, upf_q, eta):
+    """The box of the set p + G e (``used`` columns of G, g >= sum |G| per row), the linear atoms' bounds and
+    the controller's TM and its saturation pattern (soundness.md §6, §7). M (B, n_lin + m, n) stacks the
+    atoms' coefficients (midpoints, radii Ar, constants' upper bounds c_hi) over the gains of the step; one
+    product M p gives both, one M G the atoms' and the controller's share of the symbolic part (bounded
+    through the zonotope, sum |M G|). ``upf_q`` is the rounding factor of the sums over the ``used`` columns.
+
+    Returns Rlo, Rhi (the box from the set), lo, hi (``box`` where given), big (B,) (NaN, inf or beyond
+    ``divergence``), vals (B, n_lin), vc (B, m, N), vrad, Vlo, Vhi (B, m), bv (B, m, 3), the clipped range Ulo,
+    Uhi, inside, code (1 inside, 2 saturated, 0 partly) and all_inside."""
     Bn, n, N = p.shape
     nr = M.shape[1]
     m = nr - n_lin
@@ -692,7 +670,7 @@ def observe(p, G, used, g, M, aM, n_lin, gn, Ar, ar_any, c_hi, bt, has_ctl, box_
                 if ar_any:
                     for j in range(n):
                         tot += max(abs(lo[b, j]), abs(hi[b, j])) * Ar[r, j]
-                vals[b, r] = np.nextafter(np.nextafter(Z[r, 0] + _up(tot, upf, eta), np.inf) + c_hi[r], np.inf)
+                vals[b, r] = np.nextafter(np.nextafter(Z[r, 0] + _up(tot, upf_q, eta), np.inf) + c_hi[r], np.inf)
             elif has_ctl:
                 i = r - n_lin
                 vc[b, i, :] = Z[r]
@@ -704,8 +682,8 @@ def observe(p, G, used, g, M, aM, n_lin, gn, Ar, ar_any, c_hi, bt, has_ctl, box_
                 bv[b, i, 1] = bz_up
                 bv[b, i, 2] = _up(sz, upf, eta)
                 rr = vr + e1 + mg
-                vl = np.nextafter(c0 - _up(bz_dn + rr, upf, eta), -np.inf)
-                vh = np.nextafter(c0 + _up(bz_up + rr, upf, eta), np.inf)
+                vl = np.nextafter(c0 - _up(bz_dn + rr, upf_q, eta), -np.inf)
+                vh = np.nextafter(c0 + _up(bz_up + rr, upf_q, eta), np.inf)
                 Vlo[b, i] = vl
                 Vhi[b, i] = vh
                 Ulo[b, i] = min(max(vl, low[i]), high[i])
@@ -720,8 +698,9 @@ def observe(p, G, used, g, M, aM, n_lin, gn, Ar, ar_any, c_hi, bt, has_ctl, box_
 
 @njit(cache=True)
 def phi_update(Jlo, Jhi, Kt, code, all_inside, n, gm, gn, upf, eta):
-    """The point matrices Phi = mid(Jx) + mid(Ju) Lambda K and JrP >= rad(A) + gn |Phi| of the step (the
-    numpy code of the engine; Lambda is 1 where the saturation is inactive, 0 where saturated, [0, 1] else).
+    """The point matrices Phi = mid(Jx) + mid(Ju) Lambda K and JrP >= rad(A) + gn |Phi| of the step
+    (soundness.md §6; Lambda is 1 where the saturation is inactive, 0 where saturated, [0, 1] else; the
+    interval product Ju (Lambda K) in midpoint-radius form with its rounding gm |Ju_m| |LK_m|).
     Returns Phi (B, n, n), JrP (B, n, n) and phi_bad (B,) where either is not finite."""
     Bn = Jlo.shape[0]
     m = Jlo.shape[2] - n
@@ -770,10 +749,11 @@ def phi_update(Jlo, Jhi, Kt, code, all_inside, n, gm, gn, upf, eta):
 
 
 @njit(cache=True)
-def remainder_update(Phi, JrP, G, Gn, t, Q, qr, g, eps, qlo, qhi, clip_lo, clip_hi, has_clip, upf, eta):
+def remainder_update(Phi, JrP, G, Gn, t, Q, qr, g, eps, qlo, qhi, clip_lo, clip_hi, has_clip, upf, upf_q, eta):
     """G_{t+1} = [Phi G_t, diag(r)] into ``Gn`` (ring buffer of Q blocks of n columns) with
-    r = qr + |rad A| g + rounding + eps (+ the boxed oldest block when the queue is full). Returns the new
-    g = sum |G_{t+1}| per row (an upper bound) and, with ``has_clip``, the elements whose box
+    r = up(qr + up(JrP g) + eps) (+ the boxed oldest block when the queue is full; JrP >= rad(A) + gamma |Phi|
+    covers the slopes' radius and the rounding of Phi G). Returns the new g >= sum |G_{t+1}| per row (a sum
+    of up to Q n terms, made an upper bound with ``upf_q``) and, with ``has_clip``, the elements whose box
     [qlo - g, qhi + g] is not inside [clip_lo, clip_hi]."""
     Bn, n, _ = G.shape
     w = t % Q
@@ -809,12 +789,71 @@ def remainder_update(Phi, JrP, G, Gn, t, Q, qr, g, eps, qlo, qhi, clip_lo, clip_
             acc = 0.0
             for q in range(used):
                 acc += abs(Gn[b, i, q])
-            gi = _up(acc, upf, eta)
+            gi = _up(acc, upf_q, eta)
             gnew[b, i] = gi
             if has_clip and not (np.nextafter(qlo[b, i] - gi, -np.inf) >= clip_lo[i]
                                  and np.nextafter(qhi[b, i] + gi, np.inf) <= clip_hi[i]):
                 leave[b] = True
     return gnew, leave
+
+
+@njit(cache=True)
+def tm_range(coef, rad, oddf, upf, eta):
+    """Enclosures [lo, hi] (B, r) of the ranges of the TMs (coef (B, r, N), rad (B, r)) on the domain."""
+    Bn, r, _ = coef.shape
+    lo = np.empty((Bn, r))
+    hi = np.empty((Bn, r))
+    for b in range(Bn):
+        for i in range(r):
+            lo[b, i], hi[b, i] = _range_of(coef[b, i], rad[b, i], oddf, upf, eta)
+    return lo, hi
+
+
+@njit(cache=True)
+def saturate(coef, rad, lo, hi, low, high, upf, eta):
+    """TMs enclosing clip(h, low, high) for every h enclosed by (coef (B, r, N), rad (B, r)) whose range is
+    enclosed by [lo, hi] (B, r); bounds (r,). Inside the bounds a TM is kept; otherwise either
+    ``t + [min(0, high - hi), max(0, low - lo)]`` (clip(v) - v lies in it: keeps the dependence on z) or the
+    constant hull of the clipped range, whichever is narrower. Returns new (coef, rad)."""
+    Bn, r, N = coef.shape
+    oc = coef.copy()
+    orad = rad.copy()
+    for b in range(Bn):
+        for i in range(r):
+            L = lo[b, i]
+            H = hi[b, i]
+            if L >= low[i] and H <= high[i]:
+                continue
+            # option a: the TM plus the clipped amount, as a centred interval ma +- ra
+            add_hi = max(0.0, np.nextafter(low[i] - L, np.inf))
+            add_lo = min(0.0, np.nextafter(high[i] - H, -np.inf))
+            ma = add_lo * 0.5 + add_hi * 0.5
+            ra = np.nextafter(max(add_hi - ma, ma - add_lo), np.inf)
+            c0a = coef[b, i, 0] + ma
+            rad_a = _up(rad[b, i] + ra + U * abs(c0a), upf, eta)
+            wa = np.nextafter(H - L, np.inf) + 2.0 * ra
+            # option b: the constant hull of the clipped range
+            cl = min(max(L, low[i]), high[i])
+            ch = min(max(H, low[i]), high[i])
+            wb = ch - cl
+            if wb <= wa:
+                mid = cl * 0.5 + ch * 0.5
+                if abs(mid) < np.inf:
+                    mid = min(max(mid, cl), ch)
+                elif abs(cl) < np.inf:
+                    mid = cl
+                elif abs(ch) < np.inf:
+                    mid = ch
+                else:
+                    mid = 0.0
+                for q in range(N):
+                    oc[b, i, q] = 0.0
+                oc[b, i, 0] = mid
+                orad[b, i] = np.nextafter(max(ch - mid, mid - cl), np.inf)
+            else:
+                oc[b, i, 0] = c0a
+                orad[b, i] = rad_a
+    return oc, orad
 
 
 # ------------------------------------------------------------------------------------------- intervals

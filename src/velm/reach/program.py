@@ -1,9 +1,10 @@
-"""Compile sympy expressions once into a straight-line program, run it on Taylor models or intervals.
+"""Compile sympy expressions once into a straight-line program (run by the kernels of ``velm.reach.jit``).
 
 Common subexpressions are shared (``sympy.cse`` plus structural memoisation), numeric factors and terms are
 folded into one enclosing interval per node (exact rationals and sympy Floats are enclosed soundly, other
-constants such as pi through :func:`velm.interval.eval_sympy`). The same program runs on batched Taylor
-models (:func:`run_tm`) and on intervals (:func:`run_interval`).
+constants such as pi through :func:`velm.interval.eval_sympy`). :func:`velm.reach.jit.encode_program` turns a
+program into the flat arrays the kernels run: on Taylor models (``run_program``, a ``linear_head`` program)
+or on intervals (``run_interval_program``).
 
 Supported nodes: + - * /, integer powers, sin, cos, exp. Anything else raises ``ExpressionError`` with the
 offending sub-expression, at compile time.
@@ -19,10 +20,9 @@ import sympy
 
 from velm.errors import ExpressionError
 from velm.interval import Interval, eval_sympy
-from velm.reach.tm import TM, Basis
-from velm.rounding import U, gamma
+from velm.rounding import gamma
 
-__all__ = ["Program", "compile_program", "run_tm", "run_tm_stacked", "run_interval"]
+__all__ = ["Program", "compile_program", "head_tables"]
 
 
 @dataclass
@@ -49,6 +49,9 @@ class Program:
     const_mid: np.ndarray | None = None
     const_rad: np.ndarray | None = None
     rest: list[int] | None = None
+    #: the upper-rounded head tables (:func:`head_tables`) and the kernels' encoding, computed on first use
+    head: dict | None = None
+    encoded: tuple | None = None
 
     def __len__(self) -> int:
         return len(self.ops)
@@ -71,7 +74,7 @@ def compile_program(exprs: Sequence[sympy.Expr], inputs: Sequence[sympy.Symbol],
     """Compile ``exprs`` (functions of ``inputs``) into one shared straight-line program.
 
     With ``linear_head`` the terms ``c * input`` and the constants of each output's top-level sum are kept
-    apart as an exact-rational matrix (applied as one matrix product by :func:`run_tm_stacked`); only the
+    apart as an exact-rational matrix (applied as one matrix product by the kernel ``run_program``); only the
     remaining terms become ops."""
     exprs = [sympy.sympify(e) for e in exprs]
     by_name = {s.name: i for i, s in enumerate(inputs)}
@@ -179,33 +182,10 @@ def compile_program(exprs: Sequence[sympy.Expr], inputs: Sequence[sympy.Symbol],
     return Program(ops, [], n_in, list(exprs), lin_mid, lin_rad, const_mid, const_rad, rest)
 
 
-def run_tm_stacked(prog: Program, B: Basis, coef: np.ndarray, rad: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Run a ``linear_head`` program on stacked input TMs ``coef`` (S, n_in, N), ``rad`` (S, n_in).
-
-    Returns output coefficients (S, n_out, N), radii (S, n_out) and the may-vanish-denominator mask (S,)."""
-    S = coef.shape[0]
-    ins = [TM(coef[:, i], rad[:, i]) for i in range(prog.n_inputs)]
-    regs, bad = _run_ops(prog, B, ins, (S,))
-    tab = _head_tables(prog)
-    out = np.matmul(prog.lin_mid, coef)
-    abs_in = np.add.reduce(np.abs(coef), -1)  # (S, n_in)
-    # gamma |L_m| sum|X| + L_r sum|X| and (|L_m| + L_r) r_X, with the tables rounded up
-    err = abs_in @ tab["A_sum"] + rad @ tab["A_rad"]
-    out[:, :, 0] += prog.const_mid
-    err += tab["const_rad"] + U * np.abs(out[:, :, 0])  # the constant's rounding
-    if tab["rest_idx"]:
-        ri = tab["rest_idx"]
-        rt = [regs[prog.rest[i]] for i in ri]
-        for i, t in zip(ri, rt):
-            out[:, i] += t.coef
-            err[:, i] += t.rad
-        err[:, ri] += U * np.add.reduce(np.abs(out[:, ri]), -1)  # one rounding per coefficient of the sums
-    return out, B.up(err), bad
-
-
-def _head_tables(prog: Program) -> dict:
-    """Upper-rounded matrices of the linear head, computed once per program."""
-    tab = getattr(prog, "_head", None)
+def head_tables(prog: Program) -> dict:
+    """Upper-rounded matrices of the linear head (``gamma |L_m| + L_r`` and ``|L_m| + L_r``, transposed),
+    computed once per program."""
+    tab = prog.head
     if tab is None:
         aL = np.abs(prog.lin_mid)
         g = gamma(prog.n_inputs + 1)
@@ -214,93 +194,5 @@ def _head_tables(prog: Program) -> dict:
         rest_idx = [i for i, r in enumerate(prog.rest) if r >= 0]
         tab = dict(A_sum=np.ascontiguousarray(a_sum.T), A_rad=np.ascontiguousarray(a_rad.T), const_rad=prog.const_rad,
                    rest_idx=rest_idx)
-        prog._head = tab
+        prog.head = tab
     return tab
-
-
-# ------------------------------------------------------------------------------------ executors
-def run_tm(prog: Program, B: Basis, inputs: Sequence[TM], shape: tuple) -> tuple[list[TM], np.ndarray]:
-    """Run on batched TMs of batch shape ``shape``. Returns the outputs and a mask where a denominator
-    (a reciprocal's argument) may vanish."""
-    regs, bad = _run_ops(prog, B, inputs, shape)
-    return [regs[o] for o in prog.outputs], bad
-
-
-def _run_ops(prog: Program, B: Basis, inputs: Sequence[TM], shape: tuple) -> tuple[list, np.ndarray]:
-    regs: list[TM | None] = [None] * len(prog.ops)
-    caches: dict[int, dict] = {}
-    bad = np.zeros(shape, dtype=bool)
-    for i, op in enumerate(prog.ops):
-        c = op.code
-        if c == "in":
-            v = inputs[op.n]
-        elif c == "add":
-            v = regs[op.args[0]]
-            for a in op.args[1:]:
-                v = B.add(v, regs[a])
-        elif c == "mul":
-            v = regs[op.args[0]]
-            for a in op.args[1:]:
-                v = B.mul(v, regs[a])
-        elif c == "scale":
-            v = B.scale(regs[op.args[0]], op.mid, op.rad)
-        elif c == "addc":
-            v = B.add_const(regs[op.args[0]], op.mid, op.rad)
-        elif c == "const":
-            v = B.const(op.mid, op.rad, shape)
-        elif c == "pow":
-            v = B.ipow(regs[op.args[0]], op.n)
-        elif c == "recip":
-            v, b = B.reciprocal(regs[op.args[0]])
-            bad |= b
-        elif c in ("sin", "cos"):
-            a = op.args[0]
-            v = B.sin_cos(regs[a], c, caches.setdefault(a, {}))
-        elif c == "exp":
-            a = op.args[0]
-            v = B.exp(regs[a], caches.setdefault(a, {}))
-        else:  # pragma: no cover - compile_program emits only the codes above
-            raise ExpressionError(f"unknown op {c}")
-        regs[i] = v
-    return regs, bad
-
-
-def run_interval(prog: Program, inputs: Sequence[Interval]) -> tuple[list[Interval], np.ndarray]:
-    """Run on intervals (arrays broadcast). Returns the outputs and a may-vanish-denominator mask."""
-    regs: list[Interval | None] = [None] * len(prog.ops)
-    shape = np.broadcast_shapes(*[x.shape for x in inputs]) if inputs else ()
-    bad = np.zeros(shape, dtype=bool)
-    for i, op in enumerate(prog.ops):
-        c = op.code
-        if c == "in":
-            v = inputs[op.n]
-        elif c == "add":
-            v = regs[op.args[0]]
-            for a in op.args[1:]:
-                v = v + regs[a]
-        elif c == "mul":
-            v = regs[op.args[0]]
-            for a in op.args[1:]:
-                v = v * regs[a]
-        elif c == "scale":
-            v = regs[op.args[0]] * op.iv
-        elif c == "addc":
-            v = regs[op.args[0]] + op.iv
-        elif c == "const":
-            v = Interval(np.broadcast_to(op.iv.lo, shape), np.broadcast_to(op.iv.hi, shape))
-        elif c == "pow":
-            v = regs[op.args[0]].ipow(op.n)
-        elif c == "recip":
-            a = regs[op.args[0]]
-            bad = bad | a.contains_zero()
-            v = a.reciprocal()
-        elif c == "sin":
-            v = regs[op.args[0]].sin()
-        elif c == "cos":
-            v = regs[op.args[0]].cos()
-        elif c == "exp":
-            v = regs[op.args[0]].exp()
-        else:  # pragma: no cover
-            raise ExpressionError(f"unknown op {c}")
-        regs[i] = v
-    return [regs[o] for o in prog.outputs], bad
