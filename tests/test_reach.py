@@ -263,6 +263,7 @@ def test_time_offset_and_kept_taylor_models():
     traj = simulate(case.model, ctrl, S0, H, noise="bang", rng=rng, t0=10)
     _check_contained(res.boxes, traj)
     # the kept TMs: x_t - p_t(z) lies in [-rad_t, rad_t] for x_0 = center + scale * z
+    from kernel_tm import eval_poly
     from velm.reach.tm import basis
 
     Bs = basis(2, 4)
@@ -271,7 +272,7 @@ def test_time_offset_and_kept_taylor_models():
     for t in (1, 10, H):
         tm = res.tms[t]
         for i in range(2):
-            p = Bs.eval_poly(tm.coef[i], z)
+            p = eval_poly(Bs, tm.coef[i], z)
             slack = 1e-12 * (1 + np.abs(tm.coef[i]).sum())
             assert np.all(np.abs(traj[t, :, i] - p) <= tm.rad[i] + slack), (t, i)
 

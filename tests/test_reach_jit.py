@@ -1,5 +1,6 @@
-"""The compiled kernels of velm.reach.jit: every output encloses the exact (arb, 200 bits) value, they
-compute the same bounds as the numpy code, and the engine gives the same enclosures with either."""
+"""The compiled kernels of velm.reach.jit: every output encloses the exact (arb, 200 bits) value, every
+remainder is at least the numpy reference's value of the same error terms (one-sided), and the engine's
+result for a batch element does not depend on the rest of its batch."""
 
 from __future__ import annotations
 
@@ -15,14 +16,13 @@ from hypothesis import strategies as st  # noqa: E402
 from arb_oracle import arb_eval, poly_arb as _poly_arb  # noqa: E402
 
 from velm.expr import parse_arith, symbol  # noqa: E402
-from velm.reach import jit, reach_batch  # noqa: E402
+from reference_tm import reference_basis, run_interval, run_tm_stacked  # noqa: E402
+from velm.reach import compile_model, jit, reach_batch  # noqa: E402
 from velm.reach.cases import benchmark_case, sample_initial, simulate  # noqa: E402
-from velm.reach.engine import _jac_index, compile_model  # noqa: E402
-from velm.reach.program import compile_program, run_interval, run_tm_stacked  # noqa: E402
+from velm.reach.program import compile_program  # noqa: E402
 from velm.reach.tm import basis  # noqa: E402
 from velm.interval import Interval  # noqa: E402
 
-pytestmark = pytest.mark.skipif(not jit.HAVE_NUMBA, reason="numba is not installed")
 ctx.prec = 200
 
 BENCHMARKS = ["pendulum", "acc", "obstacle", "obstacle_mid", "road_2d", "car_racing", "cartpole", "cartpole_move",
@@ -46,21 +46,23 @@ PROGRAMS = [
 
 
 def _run_both(prog, Bs, coef, rad, cutoff=1e-10, rescale=False):
+    """The kernel on the batch, and the reference (no rounding allowance) element by element."""
     n = coef.shape[1] - 1
     pc, uc = np.ascontiguousarray(coef[:, :n]), np.ascontiguousarray(coef[:, n:])
     pr, ur = np.ascontiguousarray(rad[:, :n]), np.ascontiguousarray(rad[:, n:])
-    jc, jr, jbad, jlo, jhi = jit.run_program(*jit.encode_program(prog), pc, pr, uc, ur, *jit.basis_tables(Bs),
-                                             cutoff, rescale)
-    nc, nr_, nbad = run_tm_stacked(prog, Bs, coef, rad)
+    jc, jr, jbad, jlo, jhi = jit.run_program(*jit.encode_program(prog), pc, pr, uc, ur, *Bs.tables(), cutoff, rescale)
+    R = reference_basis(Bs.n, Bs.k)
+    refs = [run_tm_stacked(prog, R, coef[s:s + 1], rad[s:s + 1]) for s in range(coef.shape[0])]
+    nc, nr_, nbad = (np.concatenate([r[i] for r in refs]) for i in range(3))
     return (jc, jr, jbad, jlo, jhi), (nc, nr_, nbad)
 
 
 @pytest.mark.parametrize("which", range(len(PROGRAMS)))
 @pytest.mark.parametrize("n,k,width", [(2, 4, 0.05), (3, 3, 0.3), (3, 5, 0.02), (2, 4, 0.6)])
-def test_run_program_encloses_arb_and_matches_numpy(which, n, k, width):
+def test_run_program_encloses_arb_and_bounds_the_reference(which, n, k, width):
     """Inputs with remainders, narrow (reduced expansion orders) and wide (the refined Lagrange bound of
     sin/cos) arguments; at random points z and remainder values at +-rad the exact value of every output
-    lies within polynomial + remainder, and the bounds are those of the numpy executor."""
+    lies within polynomial + remainder, and every remainder is >= the reference's."""
     x, y, u = symbol("x"), symbol("y"), symbol("u")
     exprs = [parse_arith(t, ["x", "y", "u"]) for t in PROGRAMS[which]]
     prog = compile_program(exprs, [x, y, u], linear_head=True)
@@ -72,9 +74,9 @@ def test_run_program_encloses_arb_and_matches_numpy(which, n, k, width):
     rad = np.abs(rng.normal(size=(S, 3))) * width * 1e-3
     (jc, jr, jbad, jlo, jhi), (nc, nr_, nbad) = _run_both(prog, Bs, coef, rad, cutoff=0.0)
     assert not jbad.any() and not nbad.any()
-    # same coefficients up to summation order, same remainders up to the per-element expansion orders
+    # the same coefficients up to summation order; each remainder at least the reference's
     assert np.allclose(jc, nc, rtol=1e-12, atol=1e-15)
-    assert np.all(jr <= nr_ * 1.000001 + 1e-15) and np.all(jr >= nr_ * 0.5)
+    assert np.all(jr >= nr_)
     zs = rng.uniform(-1, 1, size=(8, n))
     zs[0], zs[1] = 1.0, -1.0
     for z in zs:
@@ -116,7 +118,7 @@ def test_run_program_flags_vanishing_denominator():
     coef[:, 1, 0] = [0.05, 2.0]
     coef[:, 1, Bs.linear_index[0]] = 0.1
     _, _, bad, _, _ = jit.run_program(*jit.encode_program(prog), np.ascontiguousarray(coef[:, :2]), np.zeros((2, 2)),
-                                      np.ascontiguousarray(coef[:, 2:]), np.zeros((2, 1)), *jit.basis_tables(Bs),
+                                      np.ascontiguousarray(coef[:, 2:]), np.zeros((2, 1)), *Bs.tables(),
                                       1e-10, False)
     assert bad.tolist() == [True, False]
 
@@ -150,7 +152,7 @@ _near = st.tuples(st.integers(-9, 9), st.sampled_from([0.0, 1e-15, -1e-15, 1e-9,
 def test_interval_program_encloses_arb(a, w, ylo, yw):
     """Boxes at and around k pi/2 (extrema of sin and cos), around 0 (the reciprocal), of zero, tiny and
     large widths: the exact value at the endpoints, random points and every k pi/2 inside lies within the
-    result; the reciprocal flags a box containing 0; the results equal numpy's ``run_interval``."""
+    result; the reciprocal flags exactly the boxes the reference flags."""
     exprs, prog, (x, y) = _iv_program()
     k, off = a
     lo_x = k * math.pi / 2 + off
@@ -159,9 +161,6 @@ def test_interval_program_encloses_arb(a, w, ylo, yw):
     J_lo, J_hi, bad = _run_iv(prog, lo, hi)
     ref, rbad = run_interval(prog, [Interval(lo[:, 0], hi[:, 0]), Interval(lo[:, 1], hi[:, 1])])
     assert bad.tolist() == rbad.tolist()
-    for i in range(len(exprs)):  # equal up to the C library's and numpy's sin/cos/exp (an ulp or two)
-        assert np.allclose(J_lo[0, i], ref[i].lo[0], rtol=1e-13, atol=1e-300, equal_nan=True)
-        assert np.allclose(J_hi[0, i], ref[i].hi[0], rtol=1e-13, atol=1e-300, equal_nan=True)
     X = [arb(lo_x), arb(lo_x + w)] + [arb(lo_x) + (arb(lo_x + w) - arb(lo_x)) * arb(f) for f in (0.25, 0.5, 0.9)]
     half_pi = arb.pi() / 2
     for j in range(int(math.floor(lo_x / (math.pi / 2))) - 1, int(math.ceil((lo_x + w) / (math.pi / 2))) + 2):
@@ -186,16 +185,18 @@ def test_interval_program_encloses_arb(a, w, ylo, yw):
 
 
 def test_interval_program_unbounded_inputs():
-    """Infinite endpoints give the unbounded or [-1, 1] results of the numpy interval layer."""
+    """Infinite endpoints give unbounded or [-1, 1] results, containing the reference interval layer's."""
     exprs, prog, _ = _iv_program()
     lo = np.array([[-np.inf, 0.0], [1.0, -np.inf]])
     hi = np.array([[np.inf, 1.0], [2.0, np.inf]])
     J_lo, J_hi, bad = _run_iv(prog, lo, hi)
     ref, rbad = run_interval(prog, [Interval(lo[:, 0], hi[:, 0]), Interval(lo[:, 1], hi[:, 1])])
     assert bad.tolist() == rbad.tolist() == [True, True]  # 1/x with 0 in x; 3 - y with y unbounded
-    for i in range(len(exprs)):
-        assert np.allclose(J_lo[:, i], ref[i].lo, rtol=1e-13, atol=1e-300, equal_nan=True)
-        assert np.allclose(J_hi[:, i], ref[i].hi, rtol=1e-13, atol=1e-300, equal_nan=True)
+    for i, text in enumerate(INTERVAL_EXPRS):
+        unbounded = ~np.isfinite(ref[i].lo) | ~np.isfinite(ref[i].hi)
+        assert np.all(J_lo[unbounded, i] == ref[i].lo[unbounded]) and np.all(J_hi[unbounded, i] == ref[i].hi[unbounded])
+        if text in ("sin(x)", "cos(x)"):
+            assert np.all(J_lo[:, i] >= -1.0) and np.all(J_hi[:, i] <= 1.0) and np.all(J_lo[0, i] == -1.0)
 
 
 # ------------------------------------------------------------------------------------------- the engine
@@ -207,35 +208,30 @@ def _batch(case, B, seed):
 
 
 @pytest.mark.parametrize("name", BENCHMARKS)
-def test_engine_same_enclosures_with_and_without_kernels(name, monkeypatch):
-    """The whole engine with the kernels and with the numpy code: the same statuses, boxes equal to 1e-9 of
-    their width and the same atom bounds (eps > 0, a batch of perturbed controllers, state clips)."""
+def test_batch_element_is_independent_of_its_batch(name):
+    """Each element run alone and inside two differently composed batches (eps > 0, perturbed controllers,
+    state clips, spec): the same status, failed step, boxes and atom bounds, bit for bit."""
     case = benchmark_case(name, eps=1e-3)
     H = min(case.horizon, 40)
     Ks, bs = _batch(case, 4, 3)
+    Ks[3] = Ks[3] * 1.5  # one aggressive controller (its sets move and re-evaluate differently)
     ctrl = case.controller
-    opts = dict(spec=case.spec, order=4, state_clip=case.state_clip)
-    res = {}
-    for mode in ("1", "0"):
-        monkeypatch.setenv("VELM_JIT", mode)
-        res[mode] = reach_batch(case.model, Ks, bs, ctrl.low, ctrl.high, case.init_box, H, **opts)
-    a, b = res["1"], res["0"]
-    assert a.status == b.status
-    ok = np.isfinite(b.boxes)
-    assert np.array_equal(ok, np.isfinite(a.boxes))
-    w = np.broadcast_to((b.boxes[..., 1] - b.boxes[..., 0])[..., None], b.boxes.shape)
-    assert np.all(np.abs(a.boxes[ok] - b.boxes[ok]) <= 1e-9 * w[ok] + 1e-13)
-    if b.atom_upper is not None:
-        fin = np.isfinite(b.atom_upper)
-        assert np.allclose(a.atom_upper[fin], b.atom_upper[fin], rtol=1e-9, atol=1e-12)
+    opts = dict(spec=case.spec, state_clip=case.state_clip)
+    full = reach_batch(case.model, Ks, bs, ctrl.low, ctrl.high, case.init_box, H, **opts)
+    rev = reach_batch(case.model, Ks[::-1], bs[::-1], ctrl.low, ctrl.high, case.init_box, H, **opts)
+    for i in range(4):
+        one = reach_batch(case.model, Ks[i:i + 1], bs[i:i + 1], ctrl.low, ctrl.high, case.init_box, H, **opts)
+        for res, j in ((full, i), (rev, 3 - i)):
+            assert res.status[j] == one.status[0] and res.failed_step[j] == one.failed_step[0], (name, i)
+            assert np.array_equal(res.boxes[j], one.boxes[0], equal_nan=True), (name, i)
+            if one.atom_upper is not None:
+                assert np.array_equal(res.atom_upper[j], one.atom_upper[0], equal_nan=True), (name, i)
 
 
 @pytest.mark.parametrize("name", ["pendulum", "cartpole", "lalo"])
-@pytest.mark.parametrize("mode", ["1", "0"])
-def test_monte_carlo_containment_both_paths(name, mode, monkeypatch):
+def test_monte_carlo_containment(name):
     """Random and bang-bang +-eps noise on the true dynamics, 2000 initial points with the box vertices:
-    inside every box at every step, with the kernels and with the numpy fallback."""
-    monkeypatch.setenv("VELM_JIT", mode)
+    inside every box at every step."""
     case = benchmark_case(name, eps=1e-3)
     H = min(case.horizon, 60)
     ctrl = case.controller
@@ -250,22 +246,30 @@ def test_monte_carlo_containment_both_paths(name, mode, monkeypatch):
         assert np.all((traj >= lo) & (traj <= hi)), (name, noise)
 
 
-def test_jacobian_kernel_matches_numpy():
-    """The interval Jacobian of cartpole (sin, cos, a division) on random boxes: the kernel's entries are
-    the numpy interval layer's (up to the last bits of sin and cos)."""
-    case = benchmark_case("cartpole")
+@pytest.mark.parametrize("name", ["cartpole", "pendulum"])
+def test_jacobian_kernel_encloses_arb(name):
+    """The interval Jacobian (sin, cos, a division) on random boxes over states and actions: at the corners
+    and random points of each box the exact derivative (arb) lies in the kernel's entry."""
+    import sympy
+
+    case = benchmark_case(name)
     cm = compile_model(case.model)
+    syms = list(case.model.symbols)
     rng = np.random.default_rng(2)
     B = 6
     c = rng.uniform(-1, 1, size=(B, cm.n + cm.m))
     r = rng.uniform(0, 0.5, size=(B, cm.n + cm.m))
     lo, hi = c - r, c + r
-    rows, cols = _jac_index(cm)
     J_lo = np.zeros((B, cm.n, cm.n + cm.m))
     J_hi = np.zeros((B, cm.n, cm.n + cm.m))
-    bad = jit.run_interval_program(*jit.encode_program(cm.jac), lo, hi, rows, cols, J_lo, J_hi)
-    ref, rbad = run_interval(cm.jac, [Interval(lo[:, i], hi[:, i]) for i in range(cm.n + cm.m)])
-    assert bad.tolist() == rbad.tolist()
-    for k, (i, j) in enumerate(cm.jac_entries):
-        assert np.allclose(J_lo[:, i, j], ref[k].lo, rtol=1e-13, atol=1e-300)
-        assert np.allclose(J_hi[:, i, j], ref[k].hi, rtol=1e-13, atol=1e-300)
+    bad = jit.run_interval_program(*jit.encode_program(cm.jac), lo, hi, cm.jac_rows, cm.jac_cols, J_lo, J_hi)
+    derivs = {(i, j): sympy.diff(e, s) for i, e in enumerate(case.model.exprs) for j, s in enumerate(syms)}
+    for b in range(B):
+        if bad[b]:
+            continue
+        for f in [np.zeros(len(syms)), np.ones(len(syms))] + [rng.uniform(0, 1, len(syms)) for _ in range(3)]:
+            env = {s: arb(float(lo[b, q])) + (arb(float(hi[b, q])) - arb(float(lo[b, q]))) * arb(float(f[q]))
+                   for q, s in enumerate(syms)}
+            for i, j in cm.jac_entries:
+                v = arb_eval(derivs[(i, j)], env)
+                assert not (v < arb(float(J_lo[b, i, j])) or v > arb(float(J_hi[b, i, j]))), (name, b, i, j)

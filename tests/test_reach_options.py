@@ -1,6 +1,6 @@
-"""Engine options and fast paths of velm.reach: the one-product polynomial bounds, the range-based intrinsic
-scale, the relative cutoff of ``rescale=True``, the Jacobian lookahead, zero scales of point boxes and the
-reuse of the slope matrices across steps with an unchanged controller."""
+"""Engine options and fast paths of velm.reach: the polynomial range bounds, the relative cutoff of
+``rescale=True``, the Jacobian lookahead, zero scales of point boxes and the reuse of the slope matrices
+across steps with an unchanged controller."""
 
 from __future__ import annotations
 
@@ -13,7 +13,10 @@ import pytest
 from velm.control import TimeVaryingLinear
 from velm.reach import reach, reach_batch
 from velm.reach.cases import benchmark_case, sample_initial, simulate
-from velm.reach.tm import TM, basis
+from velm.expr import symbol
+from velm.reach import jit
+from velm.reach.program import compile_program
+from velm.reach.tm import basis
 
 EPS = 1e-3
 
@@ -38,38 +41,48 @@ def _exact_poly(Bs, coef, z) -> Fraction:
     return total
 
 
-def test_poly_bounds3_encloses_exact_values():
-    """(down, up, sum|c|): exact rational polynomial values at vertices and random points lie in
-    [c0 - down, c0 + up], sum|c| is an upper bound, and the range-based scale never exceeds sum |F|."""
+def test_polynomial_bounds_enclose_exact_values():
+    """(down, up, sum|c|) of the kernels: exact rational polynomial values at vertices and random points lie
+    in [c0 - up(down), c0 + up(up)], sum|c| (rounded up) is an upper bound, and the range kernel encloses
+    them (including tiny magnitudes, where underflow must stay covered)."""
     rng = np.random.default_rng(11)
     Bs = basis(3, 4)
     coef = rng.normal(size=(6, Bs.N)) / (1 + Bs.deg) ** 1.5
     coef[0, Bs.even] = np.abs(coef[0, Bs.even])  # one-signed even part: the bound is then attained at 0
     coef[1] *= 1e-300  # tiny magnitudes: underflow must stay covered
-    b3 = Bs.poly_bounds3(coef)
+    lo, hi = jit.tm_range(coef[:, None, :], np.zeros((6, 1)), Bs.oddf, Bs.upf, Bs.eta)
     pts = np.concatenate([np.array(np.meshgrid(*[[-1.0, 1.0]] * 3)).reshape(3, -1).T,
                           np.zeros((1, 3)), rng.uniform(-1, 1, size=(20, 3))])
     for i in range(len(coef)):
+        d, u, sa = (Fraction(float(Bs.up(v))) for v in jit._bounds3(coef[i], Bs.oddf))
         c0 = Fraction(float(coef[i, 0]))
-        assert Fraction(float(b3[i, 2])) >= sum(abs(Fraction(float(c))) for c in coef[i])
+        assert sa >= sum(abs(Fraction(float(c))) for c in coef[i])
         for z in pts:
             v = _exact_poly(Bs, coef[i], z)
-            assert c0 - Fraction(float(b3[i, 0])) <= v <= c0 + Fraction(float(b3[i, 1]))
-    F = TM(np.where(Bs.nonconst, coef, 0.0), np.full(len(coef), 1e-9))
-    old = np.abs(F.coef).sum(-1) + F.rad  # the abs-sum scale (up to the final rounding slack)
-    assert np.all(Bs.dev_mag(F) <= old * (1 + 1e-12) + 1e-250)
+            assert c0 - d <= v <= c0 + u
+            assert Fraction(float(lo[i, 0])) <= v <= Fraction(float(hi[i, 0]))
 
 
-def test_sweep_with_per_row_thresholds():
+def test_rescaled_cutoff_is_relative_to_each_output():
+    """With ``rescale`` the cutoff sweeps each output's coefficients below cutoff * (its range magnitude): the
+    same coefficient 1e-3 of x is kept in the output x (magnitude ~0.5) and swept from x + 1000 y (magnitude
+    ~1000); without it both keep it. The swept mass goes into the remainder."""
     Bs = basis(2, 3)
-    c = np.array([[1.0, 1e-3, 2e-6, 0.5, 0, 0, 0, 0, 0, 3e-9],
-                  [1.0, 1e-3, 2e-6, 0.5, 0, 0, 0, 0, 0, 3e-9]])
-    out = Bs.sweep(TM(c.copy(), np.zeros(2)), np.array([[1e-5], [1e-8]]))
-    assert np.array_equal(out.coef[0], [1.0, 1e-3, 0, 0.5, 0, 0, 0, 0, 0, 0])
-    assert np.array_equal(out.coef[1], [1.0, 1e-3, 2e-6, 0.5, 0, 0, 0, 0, 0, 0])
-    assert out.rad[0] >= 2e-6 + 3e-9 and out.rad[1] >= 3e-9
-    same = Bs.sweep(TM(c, np.zeros(2)), 1e-20)  # nothing (but zeros) below the threshold: unchanged
-    assert np.array_equal(same.coef, c) and np.all(same.rad < 1e-200)
+    x, y = symbol("x"), symbol("y")
+    prog = compile_program([x, x + 1000 * y], [x, y], linear_head=True)
+    coef = np.zeros((1, 2, Bs.N))
+    coef[0, 0, :4] = [1.0, 1e-3, 2e-6, 0.5]
+    coef[0, 1, Bs.linear_index[1]] = 1.0
+    rad = np.zeros((1, 2))
+    args = (np.ascontiguousarray(coef[:, :1]), rad[:, :1], np.ascontiguousarray(coef[:, 1:]), rad[:, 1:])
+    for rescale, kept in ((True, [True, False]), (False, [True, True])):
+        oc, orad, *_ = jit.run_program(*jit.encode_program(prog), *args, *Bs.tables(), 1e-5, rescale)
+        assert [oc[0, 0, 1] != 0.0, oc[0, 1, 1] != 0.0] == kept, rescale
+        assert oc[0, 0, 2] == 0.0 and orad[0, 0] >= 2e-6  # 2e-6 is below both thresholds of output 0
+        if not kept[1]:
+            assert orad[0, 1] >= 1e-3
+    oc, orad, *_ = jit.run_program(*jit.encode_program(prog), *args, *Bs.tables(), 1e-20, True)
+    assert np.array_equal(oc[0, 0], coef[0, 0]) and orad[0, 0] < 1e-15  # nothing below the threshold
 
 
 @pytest.mark.parametrize("name", ["cartpole", "lalo"])
