@@ -45,7 +45,7 @@ from velm.reach.tm import Basis, basis
 from velm.rounding import gamma, next_down, next_up
 
 __all__ = ["ReachResult", "BatchReachResult", "StepTM", "SymbolicSet", "CompiledModel", "compile_model", "reach",
-           "reach_batch", "split_box", "JAC_STRETCH_MAX"]
+           "reach_batch", "split_box", "queue_upf", "JAC_STRETCH_MAX"]
 
 log = logging.getLogger(__name__)
 
@@ -186,6 +186,13 @@ class Slopes:
 
 
 # ----------------------------------------------------------------------------------------- helpers
+def queue_upf(Bs: Basis, queue: int, n: int) -> float:
+    """The rounding factor of the sums over the remainder queue: ``sum |G|`` (the new g) and ``sum |M G|``
+    (the atoms' and the controller's share) run over up to ``queue * n`` columns, plus the few terms added to
+    them before one ``up`` (n atom-coefficient terms, the polynomial bound, two dot-product roundings)."""
+    return Bs.upf_for(queue * n + n + 8)
+
+
 def split_box(box: Any, parts_per_dim: int | Sequence[int]) -> np.ndarray:
     """Split a box (n, 2) into a grid of sub-boxes (P, n, 2) that cover it (shared faces are kept)."""
     box = np.asarray(box, dtype=float)
@@ -261,8 +268,7 @@ class _Engine:
         self.N = Bs.N
         self.tabs = Bs.tables()
         self.upf, self.eta = Bs.upf, Bs.eta
-        # the longest sums of the queue: sum |G| over Q n columns (plus a few terms around them)
-        self.upf_q = Bs.upf_for(self.Q * n + n + 8)
+        self.upf_q = queue_upf(Bs, self.Q, n)
         self.gn, self.gm = gamma(n + 1), gamma(m + 1)
         self.enc = jit.encode_program(cm.f)
         self.jac_enc = jit.encode_program(cm.jac) if cm.jac is not None else None
