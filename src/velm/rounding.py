@@ -5,7 +5,7 @@ enclosure, the formulas' box bounds, the changes of coordinates) run in IEEE-754
 round-to-nearest and make their results sound with the constants and helpers of this module. No other
 module writes a rounding constant as a literal (``tests/test_rounding_core.py`` greps for them).
 
-The assumptions (docs/soundness.md §1):
+The assumptions (docs/soundness.md §2):
 
 1. ``+ - * /`` and ``sqrt`` are correctly rounded: the exact result lies within half an ulp, so
    ``next_up``/``next_down`` of a computed endpoint is a directed-rounding bound, and a sum or dot product of

@@ -183,6 +183,7 @@ class Slopes:
     bad: np.ndarray
     key: tuple
     code: np.ndarray
+    all_inside: bool
 
 
 # ----------------------------------------------------------------------------------------- helpers
@@ -374,15 +375,18 @@ class _Engine:
     def _record_atoms(self, t: int, S: SymbolicSet, lin_vals: np.ndarray) -> None:
         """Upper bounds of every atom over the set: linear ones from ``observe``, polynomial ones as the upper
         end of the range of their program run on the TMs (p, g)."""
-        allv = np.full((self.B, len(self.atoms)), np.inf)
-        if self.n_lin:
-            allv[:, self.lin_idx] = lin_vals
-        for j, enc in zip(self.poly_idx, self.poly_encs):
-            c, r, _, _, _ = jit.run_program(*enc, S.p, np.ascontiguousarray(S.g), self.zero_u, self.zero_ur,
-                                            *self.tabs, 0.0, False)
-            allv[:, j] = jit.tm_range(c, r, self.Bs.oddf, self.upf, self.eta)[1][:, 0]
-        allv = np.where(np.isnan(allv), np.inf, allv)  # not computed: the trivial bound
-        self.atom_upper[:, t] = np.where(self.alive[:, None], allv, np.inf)
+        if not self.poly_idx:
+            allv = lin_vals
+        else:
+            allv = np.full((self.B, len(self.atoms)), np.inf)
+            if self.n_lin:
+                allv[:, self.lin_idx] = lin_vals
+            for j, enc in zip(self.poly_idx, self.poly_encs):
+                c, r, _, _, _ = jit.run_program(*enc, S.p, np.ascontiguousarray(S.g), self.zero_u, self.zero_ur,
+                                                *self.tabs, 0.0, False)
+                hi = jit.tm_range(c, r, self.Bs.oddf, self.upf, self.eta)[1][:, 0]
+                allv[:, j] = np.where(hi == hi, hi, np.inf)  # NaN: not computed, the trivial bound
+        self.atom_upper[:, t] = allv if self.alive.all() else np.where(self.alive[:, None], allv, np.inf)
 
     # ------------------------------------------------------------------ §6 polynomial part
     def saturate(self, ctl: ControllerTM | None) -> tuple[np.ndarray, np.ndarray]:
@@ -409,24 +413,24 @@ class _Engine:
         elements whose denominator may vanish on R x U."""
         n, m, J = self.n, self.m, self.jac
         ctl = obs.controller
-        Ulo = ctl.Ulo if ctl is not None else np.zeros((self.B, m))
-        Uhi = ctl.Uhi if ctl is not None else np.zeros((self.B, m))
-        xlo = np.concatenate([obs.Rlo, Ulo], axis=1)
-        xhi = np.concatenate([obs.Rhi, Uhi], axis=1)
-        inside = np.logical_and.reduce((xlo >= J.lo) & (xhi <= J.hi), axis=1)  # NaN: not inside
-        need = self.alive & ~(J.valid & inside)
         prev = self.prev_region
-        self.prev_region = (xlo, xhi)
-        bad = np.zeros(self.B, dtype=bool)
+        self.prev_region = (obs.Rlo, obs.Rhi, ctl) if m else (obs.Rlo, obs.Rhi, None)
+        inside = np.logical_and.reduce((obs.Rlo >= J.lo[:, :n]) & (obs.Rhi <= J.hi[:, :n]), axis=1)  # NaN: not
+        if m and ctl is not None:
+            inside &= np.logical_and.reduce((ctl.Ulo >= J.lo[:, n:]) & (ctl.Uhi <= J.hi[:, n:]), axis=1)
+        need = ~(J.valid & inside)
+        need &= self.alive
         if not need.any():
-            return bad
+            return need
+        bad = np.zeros(self.B, dtype=bool)
         idx = np.flatnonzero(need)
-        lo, hi = xlo[idx], xhi[idx]
+        lo, hi = self._region(obs.Rlo, obs.Rhi, ctl, idx)
         pad = self.opt.jac_pad
         if pad > 0:
             shift = None
             if self.lookahead > 0 and prev is not None:  # stretch along the last step's moves
-                shift = _stretch(lo, hi, prev[0][idx], prev[1][idx], self.lookahead, JAC_STRETCH_MAX)
+                plo_prev, phi_prev = self._region(prev[0], prev[1], prev[2], idx)
+                shift = _stretch(lo, hi, plo_prev, phi_prev, self.lookahead, JAC_STRETCH_MAX)
             plo, phi = np.empty_like(lo), np.empty_like(hi)
             sr = None if shift is None else (shift[0][:, :n], shift[1][:, :n])
             plo[:, :n], phi[:, :n] = _padded(lo[:, :n], hi[:, :n], pad, sr)
@@ -447,6 +451,14 @@ class _Engine:
         bad[idx] = jbad
         return bad
 
+    def _region(self, Rlo, Rhi, ctl, idx) -> tuple[np.ndarray, np.ndarray]:
+        """The boxes R x U (over states and actions) of elements ``idx``."""
+        if not self.m:
+            return Rlo[idx], Rhi[idx]
+        Ulo = ctl.Ulo[idx] if ctl is not None else np.zeros((len(idx), self.m))
+        Uhi = ctl.Uhi[idx] if ctl is not None else np.zeros((len(idx), self.m))
+        return np.concatenate([Rlo[idx], Ulo], axis=1), np.concatenate([Rhi[idx], Uhi], axis=1)
+
     def _evaluate(self, idx: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
         """Interval Jacobians of elements ``idx`` over the boxes [lo, hi] (over states and actions)."""
         Jlo, Jhi = self.jac.Jlo[idx], self.jac.Jhi[idx]
@@ -464,11 +476,11 @@ class _Engine:
         code = ctl.code if ctl is not None else np.zeros((self.B, 0), dtype=np.int8)
         all_inside = ctl.all_inside if ctl is not None else True
         key = (self.jac.evaluations, kt if t == 0 or not self.same[t] or sl is None else sl.key[1])
-        if sl is not None and key == sl.key and np.array_equal(code, sl.code):
+        if sl is not None and key == sl.key and (all_inside and sl.all_inside or np.array_equal(code, sl.code)):
             return sl
         Phi, JrP, bad = jit.phi_update(self.jac.Jlo, self.jac.Jhi, np.ascontiguousarray(self.inp.K[:, kt]), code,
                                        all_inside, self.n, self.gm, self.gn, self.upf, self.eta)
-        self.slopes = Slopes(Phi, JrP, bad, key, code)
+        self.slopes = Slopes(Phi, JrP, bad, key, code, all_inside)
         return self.slopes
 
     # ------------------------------------------------------------------ §6 symbolic remainder, state clip
@@ -501,7 +513,10 @@ class _Engine:
     def record_failures(self, t: int, denominator: np.ndarray, diverged: np.ndarray) -> np.ndarray:
         """Mark the alive elements with a bound that could not be computed at step t (a denominator that may
         vanish; a set that is not finite, beyond ``divergence``, or non-finite slopes); returns them."""
-        newly = self.alive & (denominator | diverged)
+        newly = denominator | diverged
+        if not newly.any():
+            return newly
+        newly &= self.alive
         for i in np.flatnonzero(newly):
             self.status[i] = Status.DENOMINATOR if denominator[i] else Status.DIVERGED
             self.failed[i] = t
