@@ -422,8 +422,8 @@ class _Engine:
         need &= self.alive
         if not need.any():
             return need
-        bad = np.zeros(self.B, dtype=bool)
-        idx = np.flatnonzero(need)
+        # every element: slices (views, written in place by the kernel); else the elements that need it
+        idx = slice(None) if need.all() else np.flatnonzero(need)
         lo, hi = self._region(obs.Rlo, obs.Rhi, ctl, idx)
         pad = self.opt.jac_pad
         if pad > 0:
@@ -431,40 +431,47 @@ class _Engine:
             if self.lookahead > 0 and prev is not None:  # stretch along the last step's moves
                 plo_prev, phi_prev = self._region(prev[0], prev[1], prev[2], idx)
                 shift = _stretch(lo, hi, plo_prev, phi_prev, self.lookahead, JAC_STRETCH_MAX)
-            plo, phi = np.empty_like(lo), np.empty_like(hi)
-            sr = None if shift is None else (shift[0][:, :n], shift[1][:, :n])
-            plo[:, :n], phi[:, :n] = _padded(lo[:, :n], hi[:, :n], pad, sr)
             if m:
-                su = None if shift is None else (shift[0][:, n:], shift[1][:, n:])
-                plo[:, n:], phi[:, n:] = _padded(lo[:, n:], hi[:, n:], pad, su, self.inp.low, self.inp.high)
+                sr = su = None
+                if shift is not None:
+                    sr, su = (shift[0][:, :n], shift[1][:, :n]), (shift[0][:, n:], shift[1][:, n:])
+                rlo, rhi = _padded(lo[:, :n], hi[:, :n], pad, sr)
+                ulo, uhi = _padded(lo[:, n:], hi[:, n:], pad, su, self.inp.low, self.inp.high)
+                plo, phi = np.concatenate([rlo, ulo], axis=1), np.concatenate([rhi, uhi], axis=1)
+            else:
+                plo, phi = _padded(lo, hi, pad, shift)
             jbad = self._evaluate(idx, plo, phi)
             if jbad.any():  # the padded region may contain a vanishing denominator: the step box itself
-                retry = jbad
+                retry = np.flatnonzero(jbad)
                 plo[retry], phi[retry] = lo[retry], hi[retry]
-                jbad[retry] = self._evaluate(idx[retry], lo[retry], hi[retry])
+                sub = retry if isinstance(idx, slice) else idx[retry]
+                jbad[retry] = self._evaluate(sub, lo[retry], hi[retry])
             lo, hi = plo, phi
         else:
             jbad = self._evaluate(idx, lo, hi)
         J.lo[idx], J.hi[idx] = lo, hi
         J.valid[idx] = True
         J.evaluations += 1
+        if isinstance(idx, slice):
+            return jbad
+        bad = np.zeros(self.B, dtype=bool)
         bad[idx] = jbad
         return bad
 
     def _region(self, Rlo, Rhi, ctl, idx) -> tuple[np.ndarray, np.ndarray]:
-        """The boxes R x U (over states and actions) of elements ``idx``."""
+        """The boxes R x U (over states and actions) of elements ``idx`` (an index array or a slice)."""
         if not self.m:
             return Rlo[idx], Rhi[idx]
-        Ulo = ctl.Ulo[idx] if ctl is not None else np.zeros((len(idx), self.m))
-        Uhi = ctl.Uhi[idx] if ctl is not None else np.zeros((len(idx), self.m))
-        return np.concatenate([Rlo[idx], Ulo], axis=1), np.concatenate([Rhi[idx], Uhi], axis=1)
+        return np.concatenate([Rlo[idx], ctl.Ulo[idx]], axis=1), np.concatenate([Rhi[idx], ctl.Uhi[idx]], axis=1)
 
-    def _evaluate(self, idx: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    def _evaluate(self, idx, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
         """Interval Jacobians of elements ``idx`` over the boxes [lo, hi] (over states and actions)."""
-        Jlo, Jhi = self.jac.Jlo[idx], self.jac.Jhi[idx]
+        whole = isinstance(idx, slice)
+        Jlo, Jhi = (self.jac.Jlo, self.jac.Jhi) if whole else (self.jac.Jlo[idx], self.jac.Jhi[idx])
         jbad = jit.run_interval_program(*self.jac_enc, np.ascontiguousarray(lo), np.ascontiguousarray(hi),
                                         self.cm.jac_rows, self.cm.jac_cols, Jlo, Jhi)
-        self.jac.Jlo[idx], self.jac.Jhi[idx] = Jlo, Jhi
+        if not whole:
+            self.jac.Jlo[idx], self.jac.Jhi[idx] = Jlo, Jhi
         return jbad
 
     def update_slopes(self, t: int, ctl: ControllerTM | None) -> Slopes:
