@@ -293,6 +293,10 @@ class _Engine:
         self.jac = JacobianRegions(np.broadcast_to(cm.const_jac_lo, (B, n, n + m)).copy(),
                                    np.broadcast_to(cm.const_jac_hi, (B, n, n + m)).copy(),
                                    np.zeros((B, n + m)), np.zeros((B, n + m)), np.zeros(B, dtype=bool))
+        # views of the regions' state and action parts, and the "no element" mask
+        self._reg_R = (self.jac.lo[:, :n], self.jac.hi[:, :n])
+        self._reg_U = (self.jac.lo[:, n:], self.jac.hi[:, n:])
+        self._no_element = np.zeros(B, dtype=bool)
         self.prev_region: tuple | None = None
         self.slopes: Slopes | None = None
 
@@ -415,9 +419,14 @@ class _Engine:
         ctl = obs.controller
         prev = self.prev_region
         self.prev_region = (obs.Rlo, obs.Rhi, ctl) if m else (obs.Rlo, obs.Rhi, None)
-        inside = np.logical_and.reduce((obs.Rlo >= J.lo[:, :n]) & (obs.Rhi <= J.hi[:, :n]), axis=1)  # NaN: not
-        if m and ctl is not None:
-            inside &= np.logical_and.reduce((ctl.Ulo >= J.lo[:, n:]) & (ctl.Uhi <= J.hi[:, n:]), axis=1)
+        Rin_lo, Rin_hi = (obs.Rlo >= self._reg_R[0]), (obs.Rhi <= self._reg_R[1])  # NaN: not inside
+        if m:
+            Uin_lo, Uin_hi = (ctl.Ulo >= self._reg_U[0]), (ctl.Uhi <= self._reg_U[1])
+        if J.valid.all() and Rin_lo.all() and Rin_hi.all() and (not m or (Uin_lo.all() and Uin_hi.all())):
+            return self._no_element  # every element stays inside its region
+        inside = np.logical_and.reduce(Rin_lo & Rin_hi, axis=1)
+        if m:
+            inside &= np.logical_and.reduce(Uin_lo & Uin_hi, axis=1)
         need = ~(J.valid & inside)
         need &= self.alive
         if not need.any():
