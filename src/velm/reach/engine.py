@@ -117,7 +117,7 @@ class BatchReachResult:
 
 
 # ----------------------------------------------------------------------------------------- the set
-@dataclass
+@dataclass(slots=True)
 class SymbolicSet:
     """The sets ``{ p(z) + G e : z in [-1, 1]^n, e in [-1, 1]^(Q n) }`` of a batch (soundness.md §6).
 
@@ -131,7 +131,7 @@ class SymbolicSet:
     used: int = 0
 
 
-@dataclass
+@dataclass(slots=True)
 class ControllerTM:
     """The controller v = K_t x + b_t of one step over the set: the TM (``coef``, ``rad``) of K_t p + b_t, the
     range [Vlo, Vhi] of v over the whole set (symbolic part included), its clip [Ulo, Uhi] to the action
@@ -147,7 +147,7 @@ class ControllerTM:
     all_inside: bool
 
 
-@dataclass
+@dataclass(slots=True)
 class Observation:
     """What a step's set gives: its box [Rlo, Rhi], the reported box [lo, hi] (the initial box at step 0),
     ``big`` where it is not finite or beyond ``divergence``, and the controller of the step (None without
@@ -173,7 +173,7 @@ class JacobianRegions:
     evaluations: int = 0
 
 
-@dataclass
+@dataclass(slots=True)
 class Slopes:
     """Phi (B, n, n), JrP >= rad(A) + gamma_{n+1} |Phi| (B, n, n) and where either is not finite, with what they
     were computed from (the Jacobians' evaluation count, the gain index, the saturation pattern)."""
@@ -297,6 +297,8 @@ class _Engine:
         self._reg_R = (self.jac.lo[:, :n], self.jac.hi[:, :n])
         self._reg_U = (self.jac.lo[:, n:], self.jac.hi[:, n:])
         self._no_element = np.zeros(B, dtype=bool)
+        self._all_valid = False
+        self._all_alive = True
         self.prev_region: tuple | None = None
         self.slopes: Slopes | None = None
 
@@ -390,7 +392,7 @@ class _Engine:
                                                 *self.tabs, 0.0, False)
                 hi = jit.tm_range(c, r, self.Bs.oddf, self.upf, self.eta)[1][:, 0]
                 allv[:, j] = np.where(hi == hi, hi, np.inf)  # NaN: not computed, the trivial bound
-        self.atom_upper[:, t] = allv if self.alive.all() else np.where(self.alive[:, None], allv, np.inf)
+        self.atom_upper[:, t] = allv if self._all_alive else np.where(self.alive[:, None], allv, np.inf)
 
     # ------------------------------------------------------------------ §6 polynomial part
     def saturate(self, ctl: ControllerTM | None) -> tuple[np.ndarray, np.ndarray]:
@@ -422,7 +424,7 @@ class _Engine:
         Rin_lo, Rin_hi = (obs.Rlo >= self._reg_R[0]), (obs.Rhi <= self._reg_R[1])  # NaN: not inside
         if m:
             Uin_lo, Uin_hi = (ctl.Ulo >= self._reg_U[0]), (ctl.Uhi <= self._reg_U[1])
-        if J.valid.all() and Rin_lo.all() and Rin_hi.all() and (not m or (Uin_lo.all() and Uin_hi.all())):
+        if self._all_valid and Rin_lo.all() and Rin_hi.all() and (not m or (Uin_lo.all() and Uin_hi.all())):
             return self._no_element  # every element stays inside its region
         inside = np.logical_and.reduce(Rin_lo & Rin_hi, axis=1)
         if m:
@@ -460,6 +462,7 @@ class _Engine:
             jbad = self._evaluate(idx, lo, hi)
         J.lo[idx], J.hi[idx] = lo, hi
         J.valid[idx] = True
+        self._all_valid = bool(J.valid.all())
         J.evaluations += 1
         if isinstance(idx, slice):
             return jbad
@@ -538,6 +541,7 @@ class _Engine:
             self.failed[i] = t
             log.debug("reach: element %d %s at step %d", i, self.status[i], t)
         self.alive &= ~newly
+        self._all_alive = bool(self.alive.all())
         return newly
 
     def keep(self, S: SymbolicSet, center: np.ndarray, scale: np.ndarray) -> None:
@@ -556,7 +560,7 @@ class _Engine:
             ctl = obs.controller
             uc, ur = self.saturate(ctl)
             q = self.image(S, uc, ur)
-            denom = q[2].copy()
+            denom = q[2]  # a fresh array of the kernel
             if self.cm.jac is not None:
                 denom |= self.update_jacobian(obs)
             sl = self.update_slopes(t, ctl)
