@@ -149,11 +149,12 @@ def test_queue_sum_allowance_covers_the_queue_length():
     for v in Gn[0, 0]:
         seq += abs(v)
     assert seq == 1.0 and Fraction(seq * Bs.upf + Bs.eta) < exact
-    # the atom x >= ... : its upper bound over p + G e with p = 0 is sum |G row 0|
+    # the linear atom x (coefficients [1, 0]): its upper bound over p + G e with p = 0 is sum |G row 0|
     p = np.zeros((1, n, Bs.N))
     M = np.array([[[1.0, 0.0]]])
-    out = jit.observe(p, Gn, Q * n, g, M, np.abs(M), 1, gamma(n + 1), np.zeros((1, n)), False, np.zeros(1), np.zeros((1, 0)),
-                      False, zero, zero, False, np.zeros(0), np.zeros(0), 1e8, Bs.oddf, Bs.upf, upf_q, Bs.eta)
+    out = jit.observe(p, Gn, Q * n, g, M, np.abs(M), 1, gamma(n + 1), np.zeros((1, n)), False, np.zeros(1),
+                      np.zeros((1, 0)), False, zero, zero, False, np.zeros(0), np.zeros(0), 1e8, Bs.oddf, Bs.upf,
+                      upf_q, Bs.eta)
     vals = out[5]
     assert Fraction(float(vals[0, 0])) >= exact
 

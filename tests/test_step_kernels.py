@@ -115,8 +115,8 @@ def test_phi_update_bounds_every_slope_matrix(pattern):
             f[:, :][rng.uniform(size=(n, n + m)) < 0.3] = rng.choice([0.0, 1.0])
             J = [[arb(float(Jlo[b, i, c])) + (arb(float(Jhi[b, i, c])) - arb(float(Jlo[b, i, c]))) * arb(float(f[i, c]))
                   for c in range(n + m)] for i in range(n)]
-            lam = [arb(1) if code[b, a] == 1 else arb(0) if code[b, a] == 2 else arb(float(rng.choice([0, 1, rng.uniform()])))
-                   for a in range(m)]
+            lam = [arb(1) if code[b, a] == 1 else arb(0) if code[b, a] == 2
+                   else arb(float(rng.choice([0, 1, rng.uniform()]))) for a in range(m)]
             for i in range(n):
                 for j in range(n):
                     A = J[i][j] + sum((J[i][n + a] * lam[a] * arb(float(K[b, a, j])) for a in range(m)), arb(0))

@@ -122,7 +122,8 @@ def test_kernel_ops_enclose_arb_and_bound_the_reference(n, k, op):
     out = _kernel(Bs, op, a, b)
     for i in range(B):
         ref = _reference(R, op, a[i:i + 1], b[i:i + 1])
-        same_shape = op != "clip" or (np.count_nonzero(ref.coef[0, 1:]) == 0) == (np.count_nonzero(out.coef[i, 1:]) == 0)
+        const_ref, const_out = not np.any(ref.coef[0, 1:]), not np.any(out.coef[i, 1:])
+        same_shape = op != "clip" or const_ref == const_out
         if same_shape:  # (clip: both kept the TM or both took the constant hull)
             assert out.rad[i] >= ref.rad[0], (op, i, out.rad[i], ref.rad[0])
             if op != "clip":  # (the constant hull's midpoint moves with the range)

@@ -27,8 +27,8 @@ import numpy as np
 
 __all__ = [
     "U", "ULP", "ETA", "ETA_FLOOR", "TINY", "LIBM_ULPS", "LIBM_REL", "POW_REL", "TRIG_MAX", "GAMMA_SLACK",
-    "FLOAT_MAX", "PHASE_SLACK", "gamma", "up_factor", "ops_factor", "next_up", "next_down", "up", "down", "widen_lo", "widen_hi",
-    "libm_lo", "libm_hi", "pow_up", "enclose_rational",
+    "FLOAT_MAX", "PHASE_SLACK", "gamma", "up_factor", "ops_factor", "next_up", "next_down", "up", "down",
+    "widen_lo", "widen_hi", "libm_lo", "libm_hi", "pow_up", "enclose_rational",
 ]
 
 #: unit roundoff of binary64 round-to-nearest: |fl(x op y) - (x op y)| <= U |x op y|

@@ -503,7 +503,8 @@ class _Engine:
         return self.slopes
 
     # ------------------------------------------------------------------ §6 symbolic remainder, state clip
-    def advance(self, t: int, S: SymbolicSet, spare: np.ndarray, sl: Slopes, q: tuple) -> tuple[SymbolicSet, np.ndarray]:
+    def advance(self, t: int, S: SymbolicSet, spare: np.ndarray, sl: Slopes,
+                q: tuple) -> tuple[SymbolicSet, np.ndarray]:
         """X_{t+1} = { q(z) + [Phi G_t, diag(r)] e } written into ``spare``; returns it and the elements whose
         box leaves the state clip box."""
         qc, qr, _bad, qlo, qhi = q
