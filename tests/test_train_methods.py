@@ -131,7 +131,7 @@ def test_one_writer_per_run_directory_and_per_experiment(tmp_path, monkeypatch):
     with DirectoryLock(root, "experiment directory"):
         with pytest.raises(ConfigError, match="experiment directory .* is being written"):
             run_grid(grid, tmp_path / "exp", workers=1)
-    with pytest.raises(ConfigError, match="workers must be a positive integer"):
+    with pytest.raises(ConfigError, match="workers: expected a positive integer"):
         run_grid(grid, tmp_path / "exp", workers=0)
 
 
