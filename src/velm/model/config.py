@@ -64,7 +64,8 @@ class OperonConfig:
     max_depth: int = 10
     n_threads: int = 2  #: the cores of this machine
     local_iterations: int = 5  #: Levenberg-Marquardt steps on the constants of each individual
-    time_limit: float = 50.0  #: seconds for the whole model (split evenly over the state dimensions)
+    max_evaluations: int = 1_000_000  #: fitness evaluations (residual + Jacobian) per dimension: with generations, what ends a fit
+    time_limit: float = 600.0  #: safety net, seconds for the whole model (split over the dimensions); hitting it is reported
     objective: str = "mse"
     symbols: str = "add,sub,mul,div,sin,cos,constant,variable"  #: the paper's grammar (Fig. 1)
     max_refits: int = 3  #: refits with a new seed when an expression yields NaN/inf on the data
@@ -73,8 +74,10 @@ class OperonConfig:
     def __post_init__(self) -> None:
         if self.population_size < 2 or self.generations < 1 or self.max_length < 3:
             raise ConfigError("operon: population_size >= 2, generations >= 1 and max_length >= 3 are required")
-        if self.n_threads < 1 or self.local_iterations < 0 or self.time_limit <= 0:
-            raise ConfigError("operon: n_threads >= 1, local_iterations >= 0 and time_limit > 0 are required")
+        if self.n_threads < 1 or self.local_iterations < 0 or self.time_limit <= 0 or self.max_evaluations < 1:
+            raise ConfigError(
+                "operon: n_threads >= 1, local_iterations >= 0, max_evaluations >= 1 and time_limit > 0 are required"
+            )
         allowed = {"add", "sub", "mul", "div", "sin", "cos", "constant", "variable"}
         extra = set(self.symbols.split(",")) - allowed
         if extra:

@@ -6,12 +6,18 @@ placeholder variable names, parsed by :func:`velm.expr.parse_arith` (never evalu
 expanded into a sum, inner constants rounded to the precision operon computes in (float32), and the outer
 coefficients of the sum refitted by float64 least squares. The simplified form is kept only when it fits
 the training data as well as the raw one.
+
+A fit ends at ``generations`` or after ``max_evaluations`` fitness evaluations, whichever comes first, so the
+same seed gives the same expression on a busy or an idle machine (with ``n_threads=1``; see docs/models.md).
+The wall-clock ``time_limit`` is only a safety net: a fit it ends is reported (``stopped_by="time_limit"``
+in the stats, and a warning), because its result depends on the machine's speed and load.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import time
 import warnings
 from typing import Sequence
 
@@ -118,16 +124,48 @@ def fit_operon_dim(
         optimizer_iterations=cfg.local_iterations,
         objectives=[cfg.objective],
         n_threads=cfg.n_threads,
-        max_time=max(1, int(time_limit)),
+        max_evaluations=cfg.max_evaluations,
+        max_time=max(1, int(math.ceil(time_limit))),
         random_state=int(seed) % (2**63),
         initialization_method="btc",
     )
+    t0 = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         reg.fit(X, y)
+    seconds = time.perf_counter() - t0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
         text = reg.get_model_string(reg.model_, precision=20, names=_placeholders(X.shape[1]))
     e = operon_to_sympy(text, names)
     syms = [symbol(n) for n in names]
     simple = simplify_increment(e, syms, X, y, cfg.sig_digits)
-    stats = {"generations": int(reg.stats_.get("generations", 0)), "length": int(reg.stats_.get("model_length", 0))}
+    st = reg.stats_
+    generations = int(st.get("generations", 0))
+    evaluations = int(st.get("residual_evaluations", 0)) + int(st.get("jacobian_evaluations", 0))
+    stopped_by = stop_reason(generations, evaluations, seconds, cfg, max(1, int(math.ceil(time_limit))))
+    if stopped_by == "time_limit":
+        log.warning(
+            "operon stopped by its wall-clock safety net (%.0f s) after %d of %d generations and %d of %d "
+            "evaluations: this fit depends on the machine's load; raise operon.time_limit or lower the budget",
+            seconds, generations, cfg.generations, evaluations, cfg.max_evaluations,
+        )
+    stats = {
+        "generations": generations,
+        "evaluations": evaluations,
+        "stopped_by": stopped_by,
+        "fit_seconds": round(seconds, 3),
+        "length": int(st.get("model_length", 0)),
+    }
     return simple, stats
+
+
+def stop_reason(generations: int, evaluations: int, seconds: float, cfg: OperonConfig, max_time: int) -> str:
+    """What ended a fit: "evaluations", "generations", "time_limit", or "other" (none of the three)."""
+    if evaluations >= cfg.max_evaluations:
+        return "evaluations"
+    if generations >= cfg.generations:
+        return "generations"
+    if seconds >= 0.95 * max_time:
+        return "time_limit"
+    return "other"
