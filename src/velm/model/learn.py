@@ -5,6 +5,13 @@ Euler-discretised (s' = s + dt * g(s, a)), so the increment is the small, smooth
 information, while fitting s' directly makes the regressor spend its accuracy on reproducing the identity
 (a relative error of 1e-3 on s' would be an error of order 1e-3 / dt on g). The returned expressions are
 s'_i = s_i + (fitted increment).
+
+Every fitted expression is checked before it is kept: it must be finite on the data, and none of its
+denominators may vanish on the data box (states and actions; the card's state clip and action box where
+finite), enclosed with sound interval arithmetic (:mod:`velm.model.poles`). A fit with such a pole first
+loses its singular terms when they are negligible on the fitting data, else the dimension is refitted
+(next seed, simpler library, other backend); only when every attempt has a pole is one kept, with a
+warning and ``meta["dims"][i]["vanishing_denominators"]``.
 """
 
 from __future__ import annotations
@@ -24,6 +31,7 @@ from velm.model.bound import scenario_bound
 from velm.model.config import LearnConfig
 from velm.model.data import as_arrays, clean, split
 from velm.model.metrics import nrmse
+from velm.model.poles import data_box, drop_singular_terms, vanishing_denominators
 from velm.model.sparse import fit_sparse
 from velm.model.symbolic import SymbolicModel
 
@@ -58,6 +66,59 @@ def _finite_on(e: sympy.Expr, names: tuple[str, ...], X: np.ndarray) -> bool:
     return bool(np.all(np.isfinite(v)))
 
 
+#: the relative resolution of a float32 number (2**-23): the floor on eps for float32 data
+FLOAT32_EPS = float(np.finfo(np.float32).eps)
+
+
+def is_float32_data(*arrays: np.ndarray) -> bool:
+    """True when every value is exactly a float32 (the data came from a float32 environment, whatever
+    dtype it was stored in since: concatenation into float64 arrays keeps the values)."""
+    for a in arrays:
+        a = np.asarray(a)
+        if a.dtype == np.float32:
+            continue
+        with np.errstate(over="ignore", invalid="ignore"):
+            if not np.array_equal(a.astype(np.float32).astype(a.dtype), a):
+                return False
+    return True
+
+
+def eps_floor_relative(data_is_float32: bool, cfg: LearnConfig) -> float:
+    """The relative floor on eps: ``cfg.eps_floor``, raised to float32's resolution for float32 data."""
+    return max(cfg.eps_floor, FLOAT32_EPS) if data_is_float32 else cfg.eps_floor
+
+
+def _values(e: sympy.Expr, names: tuple[str, ...], X: np.ndarray) -> np.ndarray:
+    fn = sympy.lambdify([symbol(n) for n in names], e, modules="numpy")
+    with np.errstate(all="ignore"):
+        v = fn(*[X[:, j] for j in range(X.shape[1])])
+    return np.broadcast_to(np.asarray(v, dtype=float), (X.shape[0],))
+
+
+def _without_poles(e: sympy.Expr, i: int, names: tuple[str, ...], X_fit: np.ndarray, Y_fit: np.ndarray,
+                   X_all: np.ndarray, box: dict) -> tuple[sympy.Expr | None, list[str], list[str]]:
+    """(expression without a vanishing denominator or None, dropped terms, the vanishing denominators).
+
+    Singular terms are dropped when each stays, on every data row, below the largest residual of the fit
+    on the fitting rows (the held-out rows must not shape f: they bound its error)."""
+    poles = vanishing_denominators(e, box)
+    if not poles:
+        return e, [], []
+    target = X_fit[:, i] + Y_fit[:, i]
+    scale = float(np.max(np.abs(target - _values(e, names, X_fit))))
+    out = drop_singular_terms(e, names, X_all, scale, box)
+    if out is None:
+        return None, [], [str(d) for d in poles]
+    rest, dropped = out
+    try:
+        rest = _canonical(rest, names)
+    except ExpressionError:
+        return None, [], [str(d) for d in poles]
+    if vanishing_denominators(rest, box) or not _finite_on(rest, names, X_all):
+        return None, [], [str(d) for d in poles]
+    return rest, dropped, [str(d) for d in poles]
+
+
 def _attempts(backend: str, cfg: LearnConfig, seed: int) -> list[tuple[str, Any, int]]:
     sparse = [
         ("sparse", cfg.sparse, seed),
@@ -71,12 +132,17 @@ def _attempts(backend: str, cfg: LearnConfig, seed: int) -> list[tuple[str, Any,
 
 
 def _fit_dims(backend: str, X_fit: np.ndarray, Y_fit: np.ndarray, X_all: np.ndarray, names: tuple[str, ...],
-              n_state: int, cfg: LearnConfig, seed: int) -> tuple[list[sympy.Expr], list[dict]]:
+              n_state: int, cfg: LearnConfig, seed: int, box: dict | None = None) -> tuple[list[sympy.Expr], list[dict]]:
     """Fit every dimension; refit (new seed, simpler library, other backend) any whose expression is not
-    finite on the data. Never returns a non-finite expression."""
+    finite on the data or has a denominator that may vanish on ``box`` (name -> (lo, hi); default: the
+    range of ``X_all``). Never returns a non-finite expression; returns one with a possibly vanishing
+    denominator only when every attempt had one, with a warning and ``vanishing_denominators`` in its info."""
+    if box is None:
+        box = {n: (float(np.min(X_all[:, j])), float(np.max(X_all[:, j]))) for j, n in enumerate(names)}
     pending = list(range(n_state))
     exprs: dict[int, sympy.Expr] = {}
     info: dict[int, dict] = {i: {"refits": 0} for i in range(n_state)}
+    last_resort: dict[int, tuple[sympy.Expr, dict, str, list[str]]] = {}
     for kind, sub, s in _attempts(backend, cfg, seed):
         if not pending:
             break
@@ -109,9 +175,28 @@ def _fit_dims(backend: str, X_fit: np.ndarray, Y_fit: np.ndarray, X_all: np.ndar
                 log.warning("state %s: the %s fit yields NaN/inf on the data; refitting", names[i], kind)
                 info[i]["refits"] += 1
                 continue
+            kept, dropped, poles = _without_poles(e, i, names, X_fit, Y_fit, X_all, box)
+            if kept is None:
+                log.warning("state %s: the %s fit has denominator(s) %s that may vanish on the data box; refitting",
+                            names[i], kind, poles)
+                info[i]["refits"] += 1
+                info[i].setdefault("rejected_poles", []).append({"backend": kind, "denominators": poles})
+                last_resort.setdefault(i, (e, stats, kind, poles))
+                continue
+            if dropped:
+                log.info("state %s: dropped the negligible singular term(s) %s of the %s fit", names[i], dropped, kind)
+                info[i]["dropped_singular_terms"] = dropped
+                e = kept
             exprs[i] = e
             info[i].update(stats, backend=kind)
             pending.remove(i)
+    for i in [j for j in pending if j in last_resort]:
+        e, stats, kind, poles = last_resort[i]
+        log.warning("state %s: every fit has a denominator that may vanish on the data box (%s); keeping the first "
+                    "(%s): reachability over a box containing the pole will report it", names[i], poles, kind)
+        exprs[i] = e
+        info[i].update(stats, backend=kind, vanishing_denominators=poles)
+        pending.remove(i)
     if pending:
         raise ModelError(
             f"could not fit a finite expression for {[names[i] for i in pending]} after "
@@ -154,13 +239,16 @@ def learn(transitions: Any, card: Any, backend: str = "sparse", seed: int = 0,
     fit_idx, hold_idx = split(N, cfg.fit_fraction, rng)
     X = np.hstack([data.states, data.actions])
     Y = data.next_states - data.states
-    exprs, info = _fit_dims(backend, X[fit_idx], Y[fit_idx], X, names, n, cfg, seed)
+    box = data_box(X, names, card, n)
+    exprs, info = _fit_dims(backend, X[fit_idx], Y[fit_idx], X, names, n, cfg, seed, box)
 
     model = SymbolicModel(sn, an, exprs, 0.0)
     S_h, A_h, S2_h = data.states[hold_idx], data.actions[hold_idx], data.next_states[hold_idx]
     pred = model.predict(S_h, A_h)
     residual = S2_h - pred
-    floor = cfg.eps_floor * np.maximum(1.0, np.max(np.abs(data.next_states), axis=0))
+    f32 = is_float32_data(data.states, data.next_states)
+    floor_rel = eps_floor_relative(f32, cfg)
+    floor = floor_rel * np.maximum(1.0, np.max(np.abs(data.next_states), axis=0))
     bound = scenario_bound(residual, cfg.beta, cfg.inflation, floor)
     score = nrmse(pred, S2_h)
     seconds = time.perf_counter() - t0
@@ -179,6 +267,12 @@ def learn(transitions: Any, card: Any, backend: str = "sparse", seed: int = 0,
         "delta_per_dim": bound.delta_dim,
         "max_residual": [float(x) for x in bound.max_residual],
         "nrmse_holdout": [float(x) for x in score],
+        "float32_data": f32,
+        "eps_floor_relative": floor_rel,
+        "box": {k: [lo, hi] for k, (lo, hi) in box.items()},
+        "time_limit_hit": any(d.get("stopped_by") == "time_limit" for d in info),
+        "vanishing_denominators": {sn[i]: d["vanishing_denominators"] for i, d in enumerate(info)
+                                   if "vanishing_denominators" in d},
         "dims": info,
     }
     log.info("learned a %s model in %.2fs: eps=%s delta_M=%.3g", backend, seconds, bound.eps, bound.delta)
