@@ -88,25 +88,16 @@ def eps_floor_relative(data_is_float32: bool, cfg: LearnConfig) -> float:
     return max(cfg.eps_floor, FLOAT32_EPS) if data_is_float32 else cfg.eps_floor
 
 
-def _values(e: sympy.Expr, names: tuple[str, ...], X: np.ndarray) -> np.ndarray:
-    fn = sympy.lambdify([symbol(n) for n in names], e, modules="numpy")
-    with np.errstate(all="ignore"):
-        v = fn(*[X[:, j] for j in range(X.shape[1])])
-    return np.broadcast_to(np.asarray(v, dtype=float), (X.shape[0],))
-
-
 def _without_poles(e: sympy.Expr, i: int, names: tuple[str, ...], X_fit: np.ndarray, Y_fit: np.ndarray,
                    X_all: np.ndarray, box: dict) -> tuple[sympy.Expr | None, list[str], list[str]]:
     """(expression without a vanishing denominator or None, dropped terms, the vanishing denominators).
 
-    Singular terms are dropped when each stays, on every data row, below the largest residual of the fit
-    on the fitting rows (the held-out rows must not shape f: they bound its error)."""
+    Singular terms are dropped when each stays, on every data row, below the largest residual of the rest
+    on the fitting rows (not the held-out rows: those must not shape f, they bound its error)."""
     poles = vanishing_denominators(e, box)
     if not poles:
         return e, [], []
-    target = X_fit[:, i] + Y_fit[:, i]
-    scale = float(np.max(np.abs(target - _values(e, names, X_fit))))
-    out = drop_singular_terms(e, names, X_all, scale, box)
+    out = drop_singular_terms(e, names, X_all, X_fit, X_fit[:, i] + Y_fit[:, i], box)
     if out is None:
         return None, [], [str(d) for d in poles]
     rest, dropped = out

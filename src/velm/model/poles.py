@@ -84,27 +84,32 @@ def vanishing_denominators(e: sympy.Expr, box: Mapping[str, tuple[float, float]]
     return [d for d in denominators(e) if _may_vanish(d, box)]
 
 
-def drop_singular_terms(e: sympy.Expr, names: Sequence[str], X: np.ndarray, scale: float,
+def _values(e: sympy.Expr, syms: Sequence[sympy.Symbol], X: np.ndarray) -> np.ndarray:
+    fn = sympy.lambdify(syms, e, modules="numpy")
+    with np.errstate(all="ignore"):
+        v = fn(*[X[:, j] for j in range(X.shape[1])])
+    return np.broadcast_to(np.asarray(v, dtype=float), (X.shape[0],))
+
+
+def drop_singular_terms(e: sympy.Expr, names: Sequence[str], X: np.ndarray, X_fit: np.ndarray, y_fit: np.ndarray,
                         box: Mapping[str, tuple[float, float]]) -> tuple[sympy.Expr, list[str]] | None:
-    """``e`` without its terms that have a vanishing denominator, when each such term stays below ``scale``
-    in magnitude on every row of ``X`` (columns in the order of ``names``); None when a singular term is
-    not negligible or when the rest still has a pole."""
+    """``e`` without its terms that have a vanishing denominator, when they are negligible: each stays, on
+    every row of ``X``, below the largest residual of the remaining expression on the fitting rows
+    (``X_fit``, targets ``y_fit``), so dropping it at most doubles that error. None when a singular term
+    is not negligible or when the rest still has a pole. Columns of X are in the order of ``names``."""
     syms = [symbol(n) for n in names]
-    keep, dropped = [], []
+    keep, singular = [], []
     expanded = sympy.expand(e)
     if sympy.count_ops(expanded) > 4 * max(1, sympy.count_ops(e)):
         expanded = e
     for t in sympy.Add.make_args(expanded):
-        if not vanishing_denominators(t, box):
-            keep.append(t)
-            continue
-        fn = sympy.lambdify(syms, t, modules="numpy")
-        with np.errstate(all="ignore"):
-            v = np.broadcast_to(np.asarray(fn(*[X[:, j] for j in range(X.shape[1])]), dtype=float), (X.shape[0],))
-        if not np.all(np.isfinite(v)) or float(np.max(np.abs(v))) > scale:
-            return None
-        dropped.append(str(t))
+        (singular if vanishing_denominators(t, box) else keep).append(t)
     rest = sympy.Add(*keep)
     if vanishing_denominators(rest, box):
         return None
-    return rest, dropped
+    scale = float(np.max(np.abs(y_fit - _values(rest, syms, X_fit))))
+    for t in singular:
+        v = _values(t, syms, X)
+        if not np.all(np.isfinite(v)) or float(np.max(np.abs(v))) > scale:
+            return None
+    return rest, [str(t) for t in singular]
