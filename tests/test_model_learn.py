@@ -250,9 +250,9 @@ def test_operon_nonfinite_fit_is_refitted_with_a_new_seed(monkeypatch):
     real = op_mod.fit_operon_dim
     seeds = []
 
-    def flaky(X, y, names, cfg, seed, time_limit):
+    def flaky(X, y, names, cfg, seed, time_limit, **kw):
         seeds.append(seed)
-        e, stats = real(X, y, names, cfg, seed, time_limit)
+        e, stats = real(X, y, names, cfg, seed, time_limit, **kw)
         if len(seeds) == 2:  # the first fit of omega: inf on the data
             return 1 / (symbol("u") - symbol("u") + 0 * symbol("theta")) + e, stats
         return e, stats

@@ -147,9 +147,9 @@ def _poled_operon(monkeypatch, coef: float, calls_with_pole):
     d = collect(make("pendulum"), 4, seed=0)
     c = sympy.Float(_theta_gap(d))
 
-    def poled(X, y, names, cfg, seed, time_limit):
+    def poled(X, y, names, cfg, seed, time_limit, **kw):
         calls.append(seed)
-        e, stats = real(X, y, names, cfg, seed, time_limit)
+        e, stats = real(X, y, names, cfg, seed, time_limit, **kw)
         if names and len(calls) in calls_with_pole(len(calls)):
             e = e + sympy.Float(coef) / (symbol("theta") - c)
         return e, stats
@@ -230,16 +230,17 @@ def test_operon_time_limit_is_reported(caplog):
     rng = np.random.default_rng(0)
     X = rng.uniform(-1, 1, (3000, 3))
     y = np.sin(3 * X[:, 0]) * X[:, 1] / (2 + X[:, 2])
-    cfg = OperonConfig(population_size=1000, generations=10_000, max_evaluations=10**9, n_threads=1, time_limit=1.0)
+    cfg = OperonConfig(population_size=1000, generations=10_000, evaluation_budget=1e15, n_threads=1, time_limit=1.0)
     with caplog.at_level(logging.WARNING, logger="velm.model.operon"):
         _, stats = op_mod.fit_operon_dim(X, y, ["a", "b", "c"], cfg, seed=0, time_limit=1.0)
     assert stats["stopped_by"] == "time_limit" and stats["generations"] < cfg.generations
     assert "safety net" in caplog.text
 
 
-def test_stop_reason():
-    cfg = OperonConfig(generations=10, max_evaluations=100)
-    assert stop_reason(10, 50, 0.1, cfg, 5) == "generations"
-    assert stop_reason(3, 100, 0.1, cfg, 5) == "evaluations"
-    assert stop_reason(3, 50, 5.0, cfg, 5) == "time_limit"
-    assert stop_reason(3, 50, 0.1, cfg, 5) == "other"
+def test_stop_reason_and_budget_split():
+    cfg = OperonConfig(generations=10, evaluation_budget=4e8)
+    assert stop_reason(10, 50, 0.1, cfg, 5, 100) == "generations"
+    assert stop_reason(3, 100, 0.1, cfg, 5, 100) == "evaluations"
+    assert stop_reason(3, 50, 5.0, cfg, 5, 100) == "time_limit"
+    assert stop_reason(3, 50, 0.1, cfg, 5, 100) == "other"
+    assert op_mod.evaluations_per_dim(cfg, 200, 2) == 1_000_000 and op_mod.evaluations_per_dim(cfg, 400, 4) == 250_000

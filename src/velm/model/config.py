@@ -64,7 +64,10 @@ class OperonConfig:
     max_depth: int = 10
     n_threads: int = 2  #: the cores of this machine
     local_iterations: int = 5  #: Levenberg-Marquardt steps on the constants of each individual
-    max_evaluations: int = 1_000_000  #: fitness evaluations (residual + Jacobian) per dimension: with generations, what ends a fit
+    #: fitness evaluations (residual + Jacobian) times fitting rows per model, split evenly over the state
+    #: dimensions; with ``generations`` it is what ends a fit (4e8: pyoperon's default 1e6 evaluations per
+    #: dimension for the pendulum's 2 x 200 rows, about the time the former 50 s wall-clock limit allowed)
+    evaluation_budget: float = 4e8
     time_limit: float = 600.0  #: safety net, seconds for the whole model (split over the dimensions); hitting it is reported
     objective: str = "mse"
     symbols: str = "add,sub,mul,div,sin,cos,constant,variable"  #: the paper's grammar (Fig. 1)
@@ -74,9 +77,9 @@ class OperonConfig:
     def __post_init__(self) -> None:
         if self.population_size < 2 or self.generations < 1 or self.max_length < 3:
             raise ConfigError("operon: population_size >= 2, generations >= 1 and max_length >= 3 are required")
-        if self.n_threads < 1 or self.local_iterations < 0 or self.time_limit <= 0 or self.max_evaluations < 1:
+        if self.n_threads < 1 or self.local_iterations < 0 or self.time_limit <= 0 or not self.evaluation_budget > 0:
             raise ConfigError(
-                "operon: n_threads >= 1, local_iterations >= 0, max_evaluations >= 1 and time_limit > 0 are required"
+                "operon: n_threads >= 1, local_iterations >= 0, evaluation_budget > 0 and time_limit > 0 are required"
             )
         allowed = {"add", "sub", "mul", "div", "sin", "cos", "constant", "variable"}
         extra = set(self.symbols.split(",")) - allowed
@@ -94,7 +97,7 @@ class OperonConfig:
     @classmethod
     def medium_preset(cls) -> "OperonConfig":
         """Between the test and the default preset (about 16 s per model here); enough for cartpole."""
-        return cls(population_size=500, generations=100, max_length=40, local_iterations=5, time_limit=120.0)
+        return cls(population_size=500, generations=100, max_length=40, local_iterations=5, time_limit=600.0)
 
 
 @dataclass(frozen=True)

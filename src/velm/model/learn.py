@@ -141,12 +141,14 @@ def _fit_dims(backend: str, X_fit: np.ndarray, Y_fit: np.ndarray, X_all: np.ndar
             fits = fit_sparse(X_fit, Y_fit, names, n_state, sub, np.random.default_rng(s), dims=pending)
             found = {i: (f.increment, {"rung": f.rung, "selection": f.selection, "terms": f.n_terms}) for i, f in fits.items()}
         else:
-            from velm.model.operon import fit_operon_dim
+            from velm.model.operon import evaluations_per_dim, fit_operon_dim
 
             found = {}
+            budget = evaluations_per_dim(sub, X_fit.shape[0], n_state)
             for i in pending:
                 try:
-                    inc, stats = fit_operon_dim(X_fit, Y_fit[:, i], names, sub, s + i, sub.time_limit / n_state)
+                    inc, stats = fit_operon_dim(X_fit, Y_fit[:, i], names, sub, s + i, sub.time_limit / n_state,
+                                                max_evaluations=budget)
                     found[i] = (inc, stats)
                 except ModelError as exc:
                     log.warning("state %s: %s", names[i], exc)

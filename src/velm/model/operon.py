@@ -7,8 +7,9 @@ expanded into a sum, inner constants rounded to the precision operon computes in
 coefficients of the sum refitted by float64 least squares. The simplified form is kept only when it fits
 the training data as well as the raw one.
 
-A fit ends at ``generations`` or after ``max_evaluations`` fitness evaluations, whichever comes first, so the
-same seed gives the same expression on a busy or an idle machine (with ``n_threads=1``; see docs/models.md).
+A fit ends at ``generations`` or after its share of ``evaluation_budget`` (fitness evaluations times rows),
+whichever comes first, so the same seed gives the same expression on a busy or an idle machine (see
+docs/models.md).
 The wall-clock ``time_limit`` is only a safety net: a fit it ends is reported (``stopped_by="time_limit"``
 in the stats, and a warning), because its result depends on the machine's speed and load.
 """
@@ -28,7 +29,7 @@ from velm.errors import ExpressionError, ModelError
 from velm.expr import parse_arith, symbol
 from velm.model.config import OperonConfig
 
-__all__ = ["fit_operon_dim", "operon_to_sympy", "simplify_increment"]
+__all__ = ["fit_operon_dim", "operon_to_sympy", "simplify_increment", "evaluations_per_dim", "stop_reason"]
 
 log = logging.getLogger(__name__)
 
@@ -107,10 +108,21 @@ def simplify_increment(e: sympy.Expr, syms: Sequence[sympy.Symbol], X: np.ndarra
     return raw
 
 
+def evaluations_per_dim(cfg: OperonConfig, n_rows: int, n_dims: int) -> int:
+    """pyoperon's ``max_evaluations`` for one of ``n_dims`` fits on ``n_rows`` rows: an even share of the budget."""
+    return max(1, int(cfg.evaluation_budget / (max(1, n_rows) * max(1, n_dims))))
+
+
 def fit_operon_dim(
-    X: np.ndarray, y: np.ndarray, names: Sequence[str], cfg: OperonConfig, seed: int, time_limit: float
+    X: np.ndarray, y: np.ndarray, names: Sequence[str], cfg: OperonConfig, seed: int, time_limit: float,
+    max_evaluations: int | None = None,
 ) -> tuple[sympy.Expr, dict]:
-    """One regressor fit of the increment ``y``; returns (simplified sympy increment, stats)."""
+    """One regressor fit of the increment ``y``; returns (simplified sympy increment, stats).
+
+    ``max_evaluations`` defaults to the whole ``evaluation_budget`` over the rows of ``X`` (one dimension);
+    ``time_limit`` (seconds) is the safety net."""
+    if max_evaluations is None:
+        max_evaluations = evaluations_per_dim(cfg, X.shape[0], 1)
     try:
         from pyoperon.sklearn import SymbolicRegressor
     except ImportError as exc:  # pragma: no cover - pyoperon is a dependency
@@ -124,7 +136,7 @@ def fit_operon_dim(
         optimizer_iterations=cfg.local_iterations,
         objectives=[cfg.objective],
         n_threads=cfg.n_threads,
-        max_evaluations=cfg.max_evaluations,
+        max_evaluations=int(max_evaluations),
         max_time=max(1, int(math.ceil(time_limit))),
         random_state=int(seed) % (2**63),
         initialization_method="btc",
@@ -143,16 +155,17 @@ def fit_operon_dim(
     st = reg.stats_
     generations = int(st.get("generations", 0))
     evaluations = int(st.get("residual_evaluations", 0)) + int(st.get("jacobian_evaluations", 0))
-    stopped_by = stop_reason(generations, evaluations, seconds, cfg, max(1, int(math.ceil(time_limit))))
+    stopped_by = stop_reason(generations, evaluations, seconds, cfg, max(1, int(math.ceil(time_limit))), max_evaluations)
     if stopped_by == "time_limit":
         log.warning(
             "operon stopped by its wall-clock safety net (%.0f s) after %d of %d generations and %d of %d "
             "evaluations: this fit depends on the machine's load; raise operon.time_limit or lower the budget",
-            seconds, generations, cfg.generations, evaluations, cfg.max_evaluations,
+            seconds, generations, cfg.generations, evaluations, max_evaluations,
         )
     stats = {
         "generations": generations,
         "evaluations": evaluations,
+        "max_evaluations": int(max_evaluations),
         "stopped_by": stopped_by,
         "fit_seconds": round(seconds, 3),
         "length": int(st.get("model_length", 0)),
@@ -160,9 +173,10 @@ def fit_operon_dim(
     return simple, stats
 
 
-def stop_reason(generations: int, evaluations: int, seconds: float, cfg: OperonConfig, max_time: int) -> str:
+def stop_reason(generations: int, evaluations: int, seconds: float, cfg: OperonConfig, max_time: int,
+                max_evaluations: int) -> str:
     """What ended a fit: "evaluations", "generations", "time_limit", or "other" (none of the three)."""
-    if evaluations >= cfg.max_evaluations:
+    if evaluations >= max_evaluations:
         return "evaluations"
     if generations >= cfg.generations:
         return "generations"
