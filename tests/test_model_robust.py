@@ -238,9 +238,10 @@ def test_operon_time_limit_is_reported(caplog):
 
 
 def test_stop_reason_and_budget_split():
-    cfg = OperonConfig(generations=10, evaluation_budget=4e8)
+    cfg = OperonConfig(generations=10)
     assert stop_reason(10, 50, 0.1, cfg, 5, 100) == "generations"
     assert stop_reason(3, 100, 0.1, cfg, 5, 100) == "evaluations"
     assert stop_reason(3, 50, 5.0, cfg, 5, 100) == "time_limit"
     assert stop_reason(3, 50, 0.1, cfg, 5, 100) == "other"
-    assert op_mod.evaluations_per_dim(cfg, 200, 2) == 1_000_000 and op_mod.evaluations_per_dim(cfg, 400, 4) == 250_000
+    assert op_mod.evaluations_per_dim(cfg, 200, 2) == 1_000_000  # pyoperon's default for the pendulum
+    assert op_mod.evaluations_per_dim(cfg, 4000, 4) == 120_000

@@ -64,10 +64,9 @@ class OperonConfig:
     max_depth: int = 10
     n_threads: int = 2  #: the cores of this machine
     local_iterations: int = 5  #: Levenberg-Marquardt steps on the constants of each individual
-    #: fitness evaluations (residual + Jacobian) times fitting rows per model, split evenly over the state
-    #: dimensions; with ``generations`` it is what ends a fit (4e8: pyoperon's default 1e6 evaluations per
-    #: dimension for the pendulum's 2 x 200 rows, about the time the former 50 s wall-clock limit allowed)
-    evaluation_budget: float = 4e8
+    #: fitness evaluations (residual + Jacobian) x (fitting rows + 1000) per model, split evenly over the
+    #: state dimensions; with ``generations`` it is what ends a fit (see velm.model.operon.evaluations_per_dim)
+    evaluation_budget: float = 2.4e9
     time_limit: float = 600.0  #: safety net, seconds for the whole model (split over the dimensions); hitting it is reported
     objective: str = "mse"
     symbols: str = "add,sub,mul,div,sin,cos,constant,variable"  #: the paper's grammar (Fig. 1)

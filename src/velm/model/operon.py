@@ -7,7 +7,7 @@ expanded into a sum, inner constants rounded to the precision operon computes in
 coefficients of the sum refitted by float64 least squares. The simplified form is kept only when it fits
 the training data as well as the raw one.
 
-A fit ends at ``generations`` or after its share of ``evaluation_budget`` (fitness evaluations times rows),
+A fit ends at ``generations`` or after its share of ``evaluation_budget`` (see :func:`evaluations_per_dim`),
 whichever comes first, so the same seed gives the same expression on a busy or an idle machine (see
 docs/models.md).
 The wall-clock ``time_limit`` is only a safety net: a fit it ends is reported (``stopped_by="time_limit"``
@@ -108,9 +108,16 @@ def simplify_increment(e: sympy.Expr, syms: Sequence[sympy.Symbol], X: np.ndarra
     return raw
 
 
+#: a fitness evaluation costs about as much as this many rows more than it has (operon's fixed cost per
+#: evaluation, measured: 18 us on 200 rows, 75 us on 5000); it makes the budget a measure of time
+ROW_OVERHEAD = 1000
+
+
 def evaluations_per_dim(cfg: OperonConfig, n_rows: int, n_dims: int) -> int:
-    """pyoperon's ``max_evaluations`` for one of ``n_dims`` fits on ``n_rows`` rows: an even share of the budget."""
-    return max(1, int(cfg.evaluation_budget / (max(1, n_rows) * max(1, n_dims))))
+    """pyoperon's ``max_evaluations`` for one of ``n_dims`` fits on ``n_rows`` rows: an even share of
+    ``cfg.evaluation_budget`` (counted in evaluations x (rows + ROW_OVERHEAD)). The default 2.4e9 gives
+    pyoperon's own default, 1e6 evaluations per dimension, to the pendulum's 2 x 200 rows."""
+    return max(1, int(cfg.evaluation_budget / ((max(0, n_rows) + ROW_OVERHEAD) * max(1, n_dims))))
 
 
 def fit_operon_dim(
