@@ -66,8 +66,9 @@ def _finite_on(e: sympy.Expr, names: tuple[str, ...], X: np.ndarray) -> bool:
     return bool(np.all(np.isfinite(v)))
 
 
-#: the relative resolution of a float32 number (2**-23): the floor on eps for float32 data
-FLOAT32_EPS = float(np.finfo(np.float32).eps)
+#: the resolution of float32 data relative to 1 (the float32 spacing at 1, i.e. its machine epsilon):
+#: the relative floor on eps for float32 data (a property of the data, not a rounding allowance of the verifier)
+FLOAT32_EPS = float(np.spacing(np.float32(1.0)))
 
 
 def is_float32_data(*arrays: np.ndarray) -> bool:
