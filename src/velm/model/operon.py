@@ -6,12 +6,19 @@ placeholder variable names, parsed by :func:`velm.expr.parse_arith` (never evalu
 expanded into a sum, inner constants rounded to the precision operon computes in (float32), and the outer
 coefficients of the sum refitted by float64 least squares. The simplified form is kept only when it fits
 the training data as well as the raw one.
+
+A fit ends at ``generations`` or after its share of ``evaluation_budget`` (see :func:`evaluations_per_dim`),
+whichever comes first, so the same seed gives the same expression on a busy or an idle machine (see
+docs/models.md).
+The wall-clock ``time_limit`` is only a safety net: a fit it ends is reported (``stopped_by="time_limit"``
+in the stats, and a warning), because its result depends on the machine's speed and load.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import time
 import warnings
 from typing import Sequence
 
@@ -22,7 +29,7 @@ from velm.errors import ExpressionError, ModelError
 from velm.expr import parse_arith, symbol
 from velm.model.config import OperonConfig
 
-__all__ = ["fit_operon_dim", "operon_to_sympy", "simplify_increment"]
+__all__ = ["fit_operon_dim", "operon_to_sympy", "simplify_increment", "evaluations_per_dim", "stop_reason"]
 
 log = logging.getLogger(__name__)
 
@@ -101,10 +108,28 @@ def simplify_increment(e: sympy.Expr, syms: Sequence[sympy.Symbol], X: np.ndarra
     return raw
 
 
+#: a fitness evaluation costs about as much as this many rows more than it has (operon's fixed cost per
+#: evaluation, measured: 18 us on 200 rows, 75 us on 5000); it makes the budget a measure of time
+ROW_OVERHEAD = 1000
+
+
+def evaluations_per_dim(cfg: OperonConfig, n_rows: int, n_dims: int) -> int:
+    """pyoperon's ``max_evaluations`` for one of ``n_dims`` fits on ``n_rows`` rows: an even share of
+    ``cfg.evaluation_budget`` (counted in evaluations x (rows + ROW_OVERHEAD)). The default 2.4e9 gives
+    pyoperon's own default, 1e6 evaluations per dimension, to the pendulum's 2 x 200 rows."""
+    return max(1, int(cfg.evaluation_budget / ((max(0, n_rows) + ROW_OVERHEAD) * max(1, n_dims))))
+
+
 def fit_operon_dim(
-    X: np.ndarray, y: np.ndarray, names: Sequence[str], cfg: OperonConfig, seed: int, time_limit: float
+    X: np.ndarray, y: np.ndarray, names: Sequence[str], cfg: OperonConfig, seed: int, time_limit: float,
+    max_evaluations: int | None = None,
 ) -> tuple[sympy.Expr, dict]:
-    """One regressor fit of the increment ``y``; returns (simplified sympy increment, stats)."""
+    """One regressor fit of the increment ``y``; returns (simplified sympy increment, stats).
+
+    ``max_evaluations`` defaults to the whole ``evaluation_budget`` over the rows of ``X`` (one dimension);
+    ``time_limit`` (seconds) is the safety net."""
+    if max_evaluations is None:
+        max_evaluations = evaluations_per_dim(cfg, X.shape[0], 1)
     try:
         from pyoperon.sklearn import SymbolicRegressor
     except ImportError as exc:  # pragma: no cover - pyoperon is a dependency
@@ -118,16 +143,50 @@ def fit_operon_dim(
         optimizer_iterations=cfg.local_iterations,
         objectives=[cfg.objective],
         n_threads=cfg.n_threads,
-        max_time=max(1, int(time_limit)),
+        max_evaluations=int(max_evaluations),
+        max_time=max(1, int(math.ceil(time_limit))),
         random_state=int(seed) % (2**63),
         initialization_method="btc",
     )
+    t0 = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         reg.fit(X, y)
+    seconds = time.perf_counter() - t0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
         text = reg.get_model_string(reg.model_, precision=20, names=_placeholders(X.shape[1]))
     e = operon_to_sympy(text, names)
     syms = [symbol(n) for n in names]
     simple = simplify_increment(e, syms, X, y, cfg.sig_digits)
-    stats = {"generations": int(reg.stats_.get("generations", 0)), "length": int(reg.stats_.get("model_length", 0))}
+    st = reg.stats_
+    generations = int(st.get("generations", 0))
+    evaluations = int(st.get("residual_evaluations", 0)) + int(st.get("jacobian_evaluations", 0))
+    stopped_by = stop_reason(generations, evaluations, seconds, cfg, max(1, int(math.ceil(time_limit))), max_evaluations)
+    if stopped_by == "time_limit":
+        log.warning(
+            "operon stopped by its wall-clock safety net (%.0f s) after %d of %d generations and %d of %d "
+            "evaluations: this fit depends on the machine's load; raise operon.time_limit or lower the budget",
+            seconds, generations, cfg.generations, evaluations, max_evaluations,
+        )
+    stats = {
+        "generations": generations,
+        "evaluations": evaluations,
+        "max_evaluations": int(max_evaluations),
+        "stopped_by": stopped_by,
+        "fit_seconds": round(seconds, 3),
+        "length": int(st.get("model_length", 0)),
+    }
     return simple, stats
+
+
+def stop_reason(generations: int, evaluations: int, seconds: float, cfg: OperonConfig, max_time: int,
+                max_evaluations: int) -> str:
+    """What ended a fit: "evaluations", "generations", "time_limit", or "other" (none of the three)."""
+    if evaluations >= max_evaluations:
+        return "evaluations"
+    if generations >= cfg.generations:
+        return "generations"
+    if seconds >= 0.95 * max_time:
+        return "time_limit"
+    return "other"
