@@ -102,6 +102,10 @@ def _methods_help() -> str:
 @app.command()
 def train(
     benchmark: Optional[str] = typer.Argument(None, help="A built-in name or a card file (default pendulum)."),
+    env: Optional[str] = typer.Option(None, "--env", help="Your own environment (with --problem): "
+                                      "package.module:function, path/to/file.py:function or a Gymnasium id "
+                                      "such as Pendulum-v1."),
+    problem: Optional[str] = typer.Option(None, "--problem", help="The problem card (no dynamics) of --env."),
     preset: Optional[str] = typer.Option(None, help="quick | paper (default quick)"),
     seed: Optional[int] = typer.Option(None, help="Default 0."),
     method: Optional[str] = typer.Option(None, help=_methods_help() + " (default velm)"),
@@ -111,9 +115,11 @@ def train(
     tensorboard: Optional[str] = typer.Option(None, help="Log SB3's and the safety scalars for TensorBoard under "
                                               "this directory (same as --set tensorboard=DIR)."),
 ) -> None:
-    """Train with verified safe exploration (or the SAC baseline) and write a run directory."""
+    """Train with verified safe exploration (or the SAC baseline) and write a run directory.
+
+    Your own environment: velm train --env examples/gym_envs.py:pendulum --problem examples/gym_pendulum.yaml"""
     from velm.train import TrainConfig, train as run_train
-    from velm.train.driver import check_resume, configure
+    from velm.train.driver import check_resume, configure_run
     from velm.train.rundir import RunDir
 
     overrides = {}
@@ -126,8 +132,10 @@ def train(
         overrides["tensorboard"] = tensorboard
     try:   # every key, value and argument checked before anything is shown or run
         if resume is None:
-            configure(benchmark, preset, seed, method, overrides)
+            configure_run(benchmark, preset, seed, method, overrides, problem=problem, env=env)
         else:
+            if problem is not None:
+                raise VelmError("a resumed run keeps its saved problem card: drop --problem")
             rd = RunDir.open(resume)
             check_resume(TrainConfig.from_dict(rd.read_config()["config"]),
                          {"benchmark": benchmark, "preset": preset, "seed": seed, "method": method}, overrides, rd.path)
@@ -136,7 +144,8 @@ def train(
     counters = {"unsafe": 0, "episodes": 0, "epoch": 0, "phase": "start"}
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   TextColumn("{task.fields[status]}"), console=console) as progress:
-        task = progress.add_task(f"{benchmark or resume} ({method or 'saved method'})", total=None, status="")
+        task = progress.add_task(f"{benchmark or problem or resume} ({method or 'saved method'})", total=None,
+                                 status="")
 
         def on_event(e: dict) -> None:
             if e["kind"] == "episode":
@@ -152,7 +161,7 @@ def train(
 
         try:
             result = run_train(benchmark, preset, seed, method=method, out=out, resume=resume, progress=on_event,
-                               overrides=overrides)
+                               overrides=overrides, env=env, problem=problem)
         except VelmError as exc:
             _fail(exc)
     s = result.summary

@@ -46,6 +46,8 @@ class ProblemEnv(gym.Wrapper):
         self.spec_formula = card.spec_obj()
         self.env_reward = bool(getattr(card, "env_reward", False))
         self.reward_fn = None if self.env_reward else card.make_reward()
+        #: the dtype the environment computes its observations in (float32 rounding bounds the model's eps below)
+        self.observation_dtype = np.dtype(env.observation_space.dtype)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(n,), dtype=np.float64)
         self.action_space = gym.spaces.Box(card.action_low, card.action_high, dtype=np.float64)
         self.state = np.zeros(n)

@@ -1,4 +1,5 @@
-"""The learned-model environment M̂: steps F(s, a) = f(s, a) + U[-eps, eps] with the benchmark's reward,
+"""The learned-model environment M̂: steps F(s, a) = f(s, a) + U[-eps, eps] with the benchmark's reward (or a given
+``reward_fn``, e.g. the learned reward of a problem card with ``reward: env``),
 safety formula, initial set, horizon, action clipping and state clipping.
 
 ``LearnedModelEnv`` is a ``gymnasium.Env`` (one copy); ``VectorModelEnv`` steps many copies with one numpy
@@ -32,9 +33,11 @@ _MODES = ("truncate", "error")
 
 
 class ModelStepper:
-    """The batched transition of the learned model (shared by both environments)."""
+    """The batched transition of the learned model (shared by both environments). ``reward_fn``: the reward
+    of model transitions (``reset(batch, mask)`` and ``reward_fn(prev_s, a, next_s, cost)``, e.g. a
+    :class:`velm.model.reward.LearnedReward`); None: the card's reward (``card.make_reward()``)."""
 
-    def __init__(self, model: SymbolicModel, card: Any, on_nonfinite: str = "truncate"):
+    def __init__(self, model: SymbolicModel, card: Any, on_nonfinite: str = "truncate", reward_fn: Any = None):
         if tuple(model.state_names) != tuple(card.state_names) or tuple(model.action_names) != tuple(card.action_names):
             raise ModelError(
                 f"model variables {model.state_names}/{model.action_names} do not match the benchmark's "
@@ -46,7 +49,10 @@ class ModelStepper:
         self.card = card
         self.on_nonfinite = on_nonfinite
         self.spec = card.spec_obj()
-        self.reward_fn = card.make_reward()
+        if reward_fn is None and getattr(card, "env_reward", False):
+            raise ModelError("the card's reward is the environment's own (reward: env): give the model "
+                             "environment a reward_fn (velm.model.reward.learn_reward)")
+        self.reward_fn = card.make_reward() if reward_fn is None else reward_fn
         self.n = model.n_state
         self.m = model.n_action
         self.a_low = np.asarray(card.action_low, dtype=float)
@@ -110,11 +116,12 @@ class LearnedModelEnv(gym.Env):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, model: SymbolicModel, card: Any, seed: int | None = None, on_nonfinite: str = "truncate"):
+    def __init__(self, model: SymbolicModel, card: Any, seed: int | None = None, on_nonfinite: str = "truncate",
+                 reward_fn: Any = None):
         super().__init__()
         self.model = model
         self.card = card
-        self.stepper = ModelStepper(model, card, on_nonfinite)
+        self.stepper = ModelStepper(model, card, on_nonfinite, reward_fn)
         self.observation_space = _obs_space(self.stepper)
         self.action_space = gym.spaces.Box(self.stepper.a_low, self.stepper.a_high, dtype=np.float64)
         self.state = np.zeros(self.stepper.n)
@@ -168,12 +175,12 @@ class VectorModelEnv(_SB3VecEnv):  # type: ignore[misc,valid-type]
     """
 
     def __init__(self, model: SymbolicModel, card: Any, num_envs: int = 1, seed: int | None = None,
-                 on_nonfinite: str = "truncate"):
+                 on_nonfinite: str = "truncate", reward_fn: Any = None):
         if num_envs < 1:
             raise ConfigError(f"num_envs must be positive, got {num_envs}")
         self.model = model
         self.card = card
-        self.stepper = ModelStepper(model, card, on_nonfinite)
+        self.stepper = ModelStepper(model, card, on_nonfinite, reward_fn)
         self.render_mode = None
         obs_space = _obs_space(self.stepper)
         act_space = gym.spaces.Box(self.stepper.a_low, self.stepper.a_high, dtype=np.float64)

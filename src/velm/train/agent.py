@@ -91,10 +91,11 @@ def load_sac(ctx, env: Any):
 
 
 def model_env(ctx, model: Any, n_envs: int, seed: int):
-    """The vectorised learned-model environment (F = f plus noise in +-eps) of the run's card."""
+    """The vectorised learned-model environment (F = f plus noise in +-eps) of the run's card, with the learned
+    reward when the card's reward is the environment's own (``ctx.model_reward``)."""
     from velm.model import VectorModelEnv
 
-    return VectorModelEnv(model, ctx.card, num_envs=n_envs, seed=seed)
+    return VectorModelEnv(model, ctx.card, num_envs=n_envs, seed=seed, reward_fn=ctx.model_reward)
 
 
 def train_on_model(ctx, model: Any, steps: int) -> float:

@@ -101,6 +101,9 @@ class TrainConfig:
     card: CardOverrides = field(default_factory=CardOverrides)
     torch_threads: int = 1
     tensorboard: str = ""                #: a directory: SB3 + safety scalars logged under DIR/<run name> ("" = off)
+    #: the environment of a problem card as a SPEC (module:function, file.py:function or a Gymnasium id); ""
+    #: for a card with dynamics, or when the environment was given as a Python object (resume needs it again)
+    env: str = ""
 
     def __post_init__(self) -> None:
         if self.seed < 0:
@@ -155,12 +158,14 @@ def _card_name(benchmark: str) -> str:
     return resolve_card(benchmark).name
 
 
-def preset(benchmark: str, name: str = "quick", *, method: str = "velm", seed: int = 0) -> TrainConfig:
+def preset(benchmark: str, name: str = "quick", *, method: str = "velm", seed: int = 0,
+           card_name: str | None = None) -> TrainConfig:
     """The configuration of a preset: ``quick`` (small networks and budgets, minutes here) or ``paper`` (the
-    artifact's hyper-parameters)."""
+    artifact's hyper-parameters). ``card_name``: the card's name when ``benchmark`` does not resolve to a card
+    by itself (a problem card given as an object)."""
     if name not in PRESETS:
         raise ConfigError(f"unknown preset {name!r}; presets: {', '.join(PRESETS)}")
-    card = _card_name(benchmark)
+    card = _card_name(benchmark) if card_name is None else card_name
     if name == "quick":
         sac = SACConfig(net_arch=(64, 64), batch_size=128, buffer_size=100_000, steps_per_epoch=20_000,
                         eval_every=4_000, eval_episodes=4, patience=2, learning_starts=400,
@@ -176,7 +181,7 @@ def preset(benchmark: str, name: str = "quick", *, method: str = "velm", seed: i
 
 
 #: chosen by the command's own arguments (the benchmark argument, --preset, --method, --seed), never by --set
-_NOT_SETTABLE = ("benchmark", "preset", "method", "seed")
+_NOT_SETTABLE = ("benchmark", "preset", "method", "seed", "env")
 
 
 def apply_overrides(cfg: TrainConfig, overrides: Mapping[str, Any]) -> TrainConfig:
@@ -186,7 +191,7 @@ def apply_overrides(cfg: TrainConfig, overrides: Mapping[str, Any]) -> TrainConf
     fixed = sorted(k for k in overrides if k in _NOT_SETTABLE)
     if fixed:
         raise ConfigError(f"{', '.join(fixed)} cannot be overridden with a key: use the benchmark argument, "
-                          "--preset, --method and --seed (or the matching arguments of velm.train)")
+                          "--preset, --method, --seed and --env (or the matching arguments of velm.train)")
     return configtree.override(cfg, overrides)
 
 

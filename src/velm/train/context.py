@@ -4,12 +4,14 @@ the two ways results leave a run (one metrics row per real episode, one epochs r
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
 from velm.benchmarks import Transitions, make
+from velm.model.config import LearnConfig
 from velm.train.config import TrainConfig
 from velm.train.episodes import EpisodeResult
 from velm.train.records import RunState
@@ -39,12 +41,17 @@ def _seed_everything(seed: int, threads: int) -> np.random.Generator:
 
 
 class RunContext:
-    """The shared parts of one run; a method's loop reads and advances them."""
+    """The shared parts of one run; a method's loop reads and advances them.
 
-    def __init__(self, cfg: TrainConfig, card: Any, rd: RunDir, progress: ProgressFn | None = None):
+    ``env``: the real environment (a user's environment through its problem card,
+    :class:`velm.benchmarks.gym_env.ProblemEnv`); None: the card's own dynamics (``make(card)``)."""
+
+    def __init__(self, cfg: TrainConfig, card: Any, rd: RunDir, progress: ProgressFn | None = None,
+                 env: Any = None):
         self.cfg, self.card, self.rd = cfg, card, rd
         self.progress: ProgressFn = progress or (lambda e: None)
-        self.env = make(card)
+        self.env = make(card) if env is None else env
+        self.model_reward: Any = None   # the learned reward of the model episodes (cards with ``reward: env``)
         self.state = RunState()
         self.data = Transitions.empty(card.n_state, card.n_action)
         self.rng = _seed_everything(cfg.seed, cfg.torch_threads)
@@ -54,6 +61,15 @@ class RunContext:
             from velm.train.tblog import RunLogger
 
             self.tb = RunLogger(Path(cfg.tensorboard) / rd.path.name, ["tensorboard", "csv"])
+
+    def learn_config(self) -> LearnConfig:
+        """``cfg.model`` with ``eps_floor`` raised to the resolution of the real environment's observations
+        (float32: ``np.finfo(np.float32).eps``), so that eps covers their rounding even for an exact model."""
+        dtype = getattr(self.env, "observation_dtype", None)
+        if dtype is None or not np.issubdtype(dtype, np.floating):
+            return self.cfg.model
+        floor = float(np.finfo(dtype).eps)
+        return self.cfg.model if floor <= self.cfg.model.eps_floor else replace(self.cfg.model, eps_floor=floor)
 
     @property
     def budget_left(self) -> int:

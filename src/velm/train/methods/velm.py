@@ -171,13 +171,23 @@ class Velm(Method):
             relearn = needs_relearn(report, cfg.relearn_tolerance)
             ctx.rd.event("model_validity", epoch=ctx.state.epoch, **_jsonable(report))
         if relearn:
-            self.model = learn(ctx.data, ctx.card, backend=cfg.model_backend, seed=cfg.seed + ctx.state.epoch,
-                               config=cfg.model)
+            seed = cfg.seed + ctx.state.epoch
+            self.model = learn(ctx.data, ctx.card, backend=cfg.model_backend, seed=seed, config=ctx.learn_config())
+            self.model.meta["learned_from"] = f"{len(ctx.data)} real transitions"
             st.model_index += 1
             st.fitted_on = len(ctx.data)
             ctx.rd.write_text(f"models/model_{st.model_index}.json", self.model.to_json())
+            reward = {}
+            if ctx.card.env_reward:   # the environment's own reward: model episodes need it, learn it too
+                from velm.model.reward import learn_reward
+
+                ctx.model_reward = learn_reward(ctx.data, ctx.card, seed=seed)
+                ctx.rd.write_text(f"models/reward_{st.model_index}.json",
+                                  json.dumps(ctx.model_reward.to_dict(), indent=1))
+                reward = {"reward": str(ctx.model_reward.expr), "reward_nrmse": ctx.model_reward.meta["nrmse_holdout"]}
             ctx.rd.event("model_learned", epoch=ctx.state.epoch, index=st.model_index, eps=self.model.eps,
-                         delta=self.model.delta, confidence=self.model.confidence, equations=self.model.pretty())
+                         delta=self.model.delta, confidence=self.model.confidence, equations=self.model.pretty(),
+                         **reward)
         return time.perf_counter() - t0, relearn
 
     def distill(self, order: int):
@@ -242,6 +252,10 @@ class Velm(Method):
         if st.model_index >= 0:
             text = (ctx.rd.path / "models" / f"model_{st.model_index}.json").read_text()
             self.model = SymbolicModel.from_json(text)
+            if ctx.card.env_reward:
+                from velm.model.reward import LearnedReward
+
+                ctx.model_reward = LearnedReward.from_dict(ctx.rd.read_json(f"models/reward_{st.model_index}.json"))
         env = model_env(ctx, self.model, ctx.cfg.sac.n_envs, ctx.cfg.seed) if self.model is not None else None
         ctx.agent = load_sac(ctx, env)
         if st.verified_on_model == st.model_index >= 0 and ctx.rd.exists("controllers/latest.json"):
