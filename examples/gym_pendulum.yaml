@@ -11,7 +11,7 @@ horizon: 100
 initial:
   cos_th: [0.955, 1.0]
   sin_th: [-0.296, 0.296]
-  omega: [-0.3, 0.3]
+  omega: [-0.3001, 0.3001]   # 0.3 and the float32 rounding of the observation
 state_clip: {low: [-1.0, -1.0, -8.0], high: [1.0, 1.0, 8.0]}
 safe: cos_th >= 0.9
 reward: env

@@ -197,3 +197,16 @@ def test_the_model_env_takes_a_reward_function_and_refuses_to_guess_one():
     s, _ = env.reset(options={"state": [1.0, 0.0, 0.5]})
     _, r, *_ = env.step([1.0])
     assert r == pytest.approx(-0.25)
+
+
+def test_float32_observations_raise_the_model_eps_floor(tmp_path):
+    from velm.train.context import RunContext
+    from velm.train.driver import configure_run, problem_env
+    from velm.train.rundir import RunDir
+
+    cfg, card = configure_run(problem=PENDULUM_CARD, env=PENDULUM_SPEC)
+    ctx = RunContext(cfg, card, RunDir.create(tmp_path, "f32"), env=problem_env(card, PENDULUM_SPEC))
+    assert ctx.learn_config().eps_floor == float(np.finfo(np.float32).eps) > cfg.model.eps_floor
+    builtin = RunContext(cfg, load_card(ROOT / "src" / "velm" / "benchmarks" / "cards" / "pendulum.yaml"),
+                         RunDir.create(tmp_path, "f64"))
+    assert builtin.learn_config() == cfg.model    # velm's own float64 environments keep the configured floor

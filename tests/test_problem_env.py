@@ -102,7 +102,8 @@ def test_problem_env_refuses_broken_promises():
         ProblemEnv(gym.make("CartPole-v1"), _problem())
 
 
-@pytest.mark.parametrize("stem,factory", [("gym_pendulum", "pendulum"), ("gym_mountaincar", "mountain_car")])
+@pytest.mark.parametrize("stem,factory", [("gym_pendulum", "pendulum"), ("gym_pendulum_angle", "pendulum_angle"),
+                                          ("gym_mountaincar", "mountain_car")])
 def test_example_problems_run_gymnasiums_own_envs(stem, factory):
     c = load_card(EXAMPLES / f"{stem}.yaml")
     env = ProblemEnv(getattr(_examples_module(), factory)(), c)
@@ -110,3 +111,7 @@ def test_example_problems_run_gymnasiums_own_envs(stem, factory):
     assert len(tr) == 2 * c.horizon or stem == "gym_mountaincar"  # the car may terminate at the goal
     assert np.all(tr.states >= c.state_clip_low) and np.all(tr.states <= c.state_clip_high)
     assert np.array_equal(tr.unsafe, ~c.spec_obj().holds(tr.next_states))
+
+
+def test_problem_env_reports_the_observation_dtype():
+    assert ProblemEnv(_Walk(), _problem()).observation_dtype == np.float32
