@@ -180,6 +180,10 @@ def test_problem_and_env_must_come_together_and_fit(tmp_path):
         velm.train("MountainCarContinuous-v0", problem=PENDULUM_CARD, out=out)
     with pytest.raises(ConfigError, match="env cannot be overridden"):
         velm.train(PENDULUM_SPEC, problem=PENDULUM_CARD, out=out, overrides={"env": "x:y"})
+    with pytest.raises(ConfigError, match="problem card without dynamics: give the environment"):
+        velm.train(PENDULUM_CARD, out=out)
+    res = CliRunner().invoke(app, ["train", PENDULUM_CARD, "--out", str(out)])
+    assert res.exit_code == 2 and "problem card without dynamics" in res.output
     res = CliRunner().invoke(app, ["train", "pendulum", "--env", PENDULUM_SPEC, "--out", str(out)])
     assert res.exit_code == 2 and "needs a problem card" in res.output
     assert not out.exists()

@@ -59,7 +59,12 @@ def configure_run(benchmark: str | None = None, preset: str | None = None, seed:
                               "initial box, horizon and safety formula: velm.train(env, problem='problem.yaml') or "
                               "velm train --env SPEC --problem problem.yaml (see docs/cards.md, 'Problem cards')")
         cfg = configure(benchmark, preset, seed, method, overrides)
-        return cfg, resolve_run_card(cfg)
+        card = resolve_run_card(cfg)
+        if not card.has_dynamics:
+            raise ConfigError(f"{card.name!r} is a problem card without dynamics: give the environment that provides "
+                              f"its transitions (velm train --env SPEC --problem {cfg.benchmark}, or "
+                              "velm.train(env, problem=...))")
+        return cfg, card
     if benchmark is not None:
         raise ConfigError(f"give either a benchmark ({benchmark!r}) or an environment with its problem card, not both")
     if env is None:
