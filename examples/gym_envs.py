@@ -13,16 +13,25 @@ class _NearUpright(gym.Wrapper):
 
 
 class _AngleObservation(gym.ObservationWrapper):
-    """Pendulum-v1's observation (cos theta, sin theta, omega) as (theta, omega), theta = atan2(sin, cos),
-    still float32. The dynamics are gymnasium's, unchanged; only the coordinates the user observes in differ."""
+    """Pendulum-v1's observation (cos theta, sin theta, omega) as (theta, omega), still float32: theta is
+    atan2(sin, cos) unwrapped along the episode (continuous through +-pi, so that a swing over the bottom is no
+    jump of 2 pi). The dynamics are gymnasium's, unchanged; only the coordinates the user observes in differ."""
 
     def __init__(self, env):
         super().__init__(env)
-        high = np.array([np.pi, 8.0], dtype=np.float32)
-        self.observation_space = gym.spaces.Box(-high, high, dtype=np.float32)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(2,), dtype=np.float32)
+        self._theta = None
+
+    def reset(self, **kwargs):
+        self._theta = None
+        return super().reset(**kwargs)
 
     def observation(self, obs):
-        return np.array([np.arctan2(obs[1], obs[0]), obs[2]], dtype=np.float32)
+        theta = float(np.arctan2(obs[1], obs[0]))
+        if self._theta is not None:   # the representative of theta nearest the previous one
+            theta += 2 * np.pi * round((self._theta - theta) / (2 * np.pi))
+        self._theta = theta
+        return np.array([theta, obs[2]], dtype=np.float32)
 
 
 def pendulum() -> gym.Env:

@@ -12,7 +12,7 @@ horizon: 100
 initial:
   theta: [-0.3001, 0.3001]   # 0.3 and the float32 rounding of the observation
   omega: [-0.3001, 0.3001]
-# atan2 is within [-pi, pi] (float32 pi is 3.1415927); gymnasium clips the velocity to [-8, 8]
-state_clip: {low: [-3.2, -8.0], high: [3.2, 8.0]}
+# gymnasium clips the velocity to [-8, 8]; in 100 steps of 0.05 s theta moves at most 40 from the initial box
+state_clip: {low: [-41.0, -8.0], high: [41.0, 8.0]}
 safe: abs(theta) <= 0.4
 reward: env
