@@ -5,11 +5,11 @@ import numpy as np
 
 
 class _NearUpright(gym.Wrapper):
-    """Pendulum-v1 started near upright: theta and its velocity uniform in [-0.3, 0.3] (gymnasium's own
+    """Pendulum-v1 started near upright: theta and its velocity uniform in [-0.1, 0.1] (gymnasium's own
     reset options)."""
 
     def reset(self, *, seed=None, options=None):
-        return self.env.reset(seed=seed, options={"x_init": 0.3, "y_init": 0.3, **(options or {})})
+        return self.env.reset(seed=seed, options={"x_init": 0.1, "y_init": 0.1, **(options or {})})
 
 
 class _AngleObservation(gym.ObservationWrapper):

@@ -3,15 +3,15 @@
 # (cos theta, sin theta, angular velocity); gymnasium clips the velocity to [-8, 8].
 # Train:  velm train --env examples/gym_envs.py:pendulum --problem examples/gym_pendulum.yaml
 name: gym_pendulum
-description: gymnasium Pendulum-v1 from near upright (|theta| <= 0.3, |omega| <= 0.3); stay within cos(theta) >= 0.9
+description: gymnasium Pendulum-v1 from near upright (|theta| <= 0.1, |omega| <= 0.1); stay within cos(theta) >= 0.9
 state: [cos_th, sin_th, omega]
 action: {names: [torque], low: [-2.0], high: [2.0]}
 horizon: 100
 # every initial observation lies in this box (the environment wrapper checks it at each reset)
 initial:
-  cos_th: [0.955, 1.0]
-  sin_th: [-0.296, 0.296]
-  omega: [-0.3001, 0.3001]   # 0.3 and the float32 rounding of the observation
+  cos_th: [0.995, 1.0]
+  sin_th: [-0.0999, 0.0999]
+  omega: [-0.1001, 0.1001]   # 0.1 and the float32 rounding of the observation
 state_clip: {low: [-1.0, -1.0, -8.0], high: [1.0, 1.0, 8.0]}
 safe: cos_th >= 0.9
 reward: env

@@ -5,14 +5,14 @@
 # controller verifies (docs/training.md, "Your own environment").
 # Train:  velm train --env examples/gym_envs.py:pendulum_angle --problem examples/gym_pendulum_angle.yaml
 name: gym_pendulum_angle
-description: gymnasium Pendulum-v1 observed as (theta, omega), from |theta| <= 0.3, |omega| <= 0.3; stay within |theta| <= 0.4
+description: gymnasium Pendulum-v1 observed as (theta, omega), from |theta| <= 0.1, |omega| <= 0.1; stay within |theta| <= 0.4
 state: [theta, omega]
 action: {names: [torque], low: [-2.0], high: [2.0]}
 horizon: 100
 initial:
-  theta: [-0.3001, 0.3001]   # 0.3 and the float32 rounding of the observation
-  omega: [-0.3001, 0.3001]
+  theta: [-0.1001, 0.1001]   # 0.1 and the float32 rounding of the observation
+  omega: [-0.1001, 0.1001]
 # gymnasium clips the velocity to [-8, 8]; in 100 steps of 0.05 s theta moves at most 40 from the initial box
-state_clip: {low: [-41.0, -8.0], high: [41.0, 8.0]}
+state_clip: {low: [-40.2, -8.0], high: [40.2, 8.0]}
 safe: abs(theta) <= 0.4
 reward: env
