@@ -121,7 +121,8 @@ def check_resume(cfg: TrainConfig, given: Mapping[str, Any], overrides: Mapping[
 
 
 def train(benchmark: str | EnvSource | None = None, preset: str | None = None, seed: int | None = None, *,
-          env: EnvSource | None = None, problem: str | Path | Card | None = None, method: str | None = None, out: str | Path = "runs", resume: str | Path | None = None, progress: ProgressFn | None = None,
+          env: EnvSource | None = None, problem: str | Path | Card | None = None, method: str | None = None,
+          out: str | Path = "runs", resume: str | Path | None = None, progress: ProgressFn | None = None,
           plots: bool = True, run_dir: str | Path | None = None, overrides: Mapping[str, Any] | None = None,
           **more_overrides: Any) -> RunResult:
     """Run a training method (``method``: see :func:`velm.train.methods.names`) and return its rows and summary.
