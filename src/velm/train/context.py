@@ -12,6 +12,7 @@ import numpy as np
 
 from velm.benchmarks import Transitions, make
 from velm.model.config import LearnConfig
+from velm.rounding import machine_eps
 from velm.train.config import TrainConfig
 from velm.train.episodes import EpisodeResult
 from velm.train.records import RunState
@@ -64,11 +65,12 @@ class RunContext:
 
     def learn_config(self) -> LearnConfig:
         """``cfg.model`` with ``eps_floor`` raised to the resolution of the real environment's observations
-        (float32: ``np.finfo(np.float32).eps``), so that eps covers their rounding even for an exact model."""
+        (float32: its machine epsilon, ``velm.rounding.machine_eps``), so that eps covers their rounding even for
+        an exact model."""
         dtype = getattr(self.env, "observation_dtype", None)
         if dtype is None or not np.issubdtype(dtype, np.floating):
             return self.cfg.model
-        floor = float(np.finfo(dtype).eps)
+        floor = machine_eps(dtype)
         return self.cfg.model if floor <= self.cfg.model.eps_floor else replace(self.cfg.model, eps_floor=floor)
 
     @property
