@@ -2,6 +2,8 @@
 # about 26 degrees of upright (cos theta >= 0.9) while it learns to balance. Observations are
 # (cos theta, sin theta, angular velocity); gymnasium clips the velocity to [-8, 8].
 # Train:  velm train --env examples/gym_envs.py:pendulum --problem examples/gym_pendulum.yaml
+# In these coordinates no controller verifies (cos theta is not controllable to first order near upright and its
+# model error accumulates): gym_pendulum_angle.yaml observes the same environment as (theta, omega) and does.
 name: gym_pendulum
 description: gymnasium Pendulum-v1 from near upright (|theta| <= 0.1, |omega| <= 0.1); stay within cos(theta) >= 0.9
 state: [cos_th, sin_th, omega]

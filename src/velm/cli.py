@@ -117,7 +117,8 @@ def train(
 ) -> None:
     """Train with verified safe exploration (or the SAC baseline) and write a run directory.
 
-    Your own environment: velm train --env examples/gym_envs.py:pendulum --problem examples/gym_pendulum.yaml"""
+    Your own environment: velm train --env examples/gym_envs.py:pendulum_angle --problem
+    examples/gym_pendulum_angle.yaml"""
     from velm.train import TrainConfig, train as run_train
     from velm.train.driver import check_resume, configure_run
     from velm.train.rundir import RunDir
