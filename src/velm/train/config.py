@@ -189,9 +189,11 @@ def apply_overrides(cfg: TrainConfig, overrides: Mapping[str, Any]) -> TrainConf
     the CLI) are parsed as the field's type, other values checked against it; an unknown key names the valid
     keys of its section; every key and value is checked before the configuration is built."""
     fixed = sorted(k for k in overrides if k in _NOT_SETTABLE)
+    if "env" in fixed:
+        raise ConfigError("env cannot be overridden with a key: use --env (or env= of velm.train)")
     if fixed:
         raise ConfigError(f"{', '.join(fixed)} cannot be overridden with a key: use the benchmark argument, "
-                          "--preset, --method, --seed and --env (or the matching arguments of velm.train)")
+                          "--preset, --method and --seed (or the matching arguments of velm.train)")
     return configtree.override(cfg, overrides)
 
 
