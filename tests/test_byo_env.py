@@ -203,14 +203,17 @@ def test_the_model_env_takes_a_reward_function_and_refuses_to_guess_one():
     assert r == pytest.approx(-0.25)
 
 
-def test_float32_observations_raise_the_model_eps_floor(tmp_path):
-    from velm.train.context import RunContext
-    from velm.train.driver import configure_run, problem_env
-    from velm.train.rundir import RunDir
+def test_float32_observations_raise_the_model_eps_floor():
+    """gymnasium's envs observe in float32: the learner sees float32 data and floors eps at its resolution
+    (velm.model.learn), so an exact model of float32 data still contains the real transitions."""
+    from velm.benchmarks import collect
+    from velm.benchmarks.gym_env import ProblemEnv
+    from velm.model import learn
+    from velm.train.userenv import resolve_env
 
-    cfg, card = configure_run(problem=PENDULUM_CARD, env=PENDULUM_SPEC)
-    ctx = RunContext(cfg, card, RunDir.create(tmp_path, "f32"), env=problem_env(card, PENDULUM_SPEC))
-    assert ctx.learn_config().eps_floor == float(np.finfo(np.float32).eps) > cfg.model.eps_floor
-    builtin = RunContext(cfg, load_card(ROOT / "src" / "velm" / "benchmarks" / "cards" / "pendulum.yaml"),
-                         RunDir.create(tmp_path, "f64"))
-    assert builtin.learn_config() == cfg.model    # velm's own float64 environments keep the configured floor
+    card = load_card(PENDULUM_CARD)
+    data = collect(ProblemEnv(resolve_env(PENDULUM_SPEC), card), 4, seed=0)
+    model = learn(data, card, backend="sparse", seed=0)
+    assert model.meta["float32_data"]
+    assert model.meta["eps_floor_relative"] >= 2.0**-23
+    assert np.all(model.eps >= 2.0**-23)  # the floor is relative to max(1, max |s'_i|)

@@ -232,9 +232,3 @@ def mul_down(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     err = _two_product_error(a, b, p)
     keep = _exact_product(a, b, err) | (err > 0)
     return _finite_overflow(a, b, nan_to_down(np.where(keep, p, next_down(p))), 1.0)
-
-
-def machine_eps(dtype: Any) -> float:
-    """The machine epsilon (the spacing of 1.0) of a floating dtype, e.g. of an environment's float32
-    observations."""
-    return float(np.finfo(dtype).eps)

@@ -4,15 +4,12 @@ the two ways results leave a run (one metrics row per real episode, one epochs r
 
 from __future__ import annotations
 
-from dataclasses import replace
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
 from velm.benchmarks import Transitions, make
-from velm.model.config import LearnConfig
-from velm.rounding import machine_eps
 from velm.train.config import TrainConfig
 from velm.train.episodes import EpisodeResult
 from velm.train.records import RunState
@@ -62,16 +59,6 @@ class RunContext:
             from velm.train.tblog import RunLogger
 
             self.tb = RunLogger(Path(cfg.tensorboard) / rd.path.name, ["tensorboard", "csv"])
-
-    def learn_config(self) -> LearnConfig:
-        """``cfg.model`` with ``eps_floor`` raised to the resolution of the real environment's observations
-        (float32: its machine epsilon, ``velm.rounding.machine_eps``), so that eps covers their rounding even for
-        an exact model."""
-        dtype = getattr(self.env, "observation_dtype", None)
-        if dtype is None or not np.issubdtype(dtype, np.floating):
-            return self.cfg.model
-        floor = machine_eps(dtype)
-        return self.cfg.model if floor <= self.cfg.model.eps_floor else replace(self.cfg.model, eps_floor=floor)
 
     @property
     def budget_left(self) -> int:

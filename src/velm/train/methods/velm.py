@@ -172,7 +172,7 @@ class Velm(Method):
             ctx.rd.event("model_validity", epoch=ctx.state.epoch, **_jsonable(report))
         if relearn:
             seed = cfg.seed + ctx.state.epoch
-            self.model = learn(ctx.data, ctx.card, backend=cfg.model_backend, seed=seed, config=ctx.learn_config())
+            self.model = learn(ctx.data, ctx.card, backend=cfg.model_backend, seed=seed, config=cfg.model)
             self.model.meta["learned_from"] = f"{len(ctx.data)} real transitions"
             st.model_index += 1
             st.fitted_on = len(ctx.data)
