@@ -238,7 +238,7 @@ def test_diverging_sac_baseline_stops_with_a_reason_and_keeps_its_episodes(tmp_p
 
     def learn_then_nan(self, *args, **kwargs):
         calls["n"] += 1
-        if calls["n"] == 1:
+        if calls["n"] <= 2:                     # the first epoch's two episodes (one learn call each)
             return real_learn(self, *args, **kwargs)
         raise ValueError("Expected parameter loc to satisfy the constraint Real(), but found invalid values: nan")
 

@@ -55,3 +55,8 @@ class VerificationFailed(VelmError):
 
 class ConfigError(VelmError):
     """A configuration key or value is invalid."""
+
+
+class RunDirectoryError(ConfigError):
+    """A run or experiment directory cannot be used: a file a resume reads back is missing, truncated or corrupt,
+    or the directory cannot be written (read-only, full, not a directory). The message names the file."""

@@ -3,6 +3,7 @@ run directory, train it on a learned model with early stopping, and feed it real
 
 from __future__ import annotations
 
+import io
 import time
 from typing import Any
 
@@ -10,10 +11,13 @@ import numpy as np
 
 from velm.benchmarks import Transitions
 
-__all__ = ["EarlyStopping", "new_sac", "load_sac", "save_sac", "model_env", "train_on_model", "feed_replay"]
+__all__ = ["EarlyStopping", "new_sac", "load_sac", "sac_bytes", "AGENT_FILES", "model_env", "train_on_model",
+           "feed_replay"]
 
 _AGENT_FILE = "checkpoint/sac.zip"
 _REPLAY_FILE = "checkpoint/replay.pkl"
+#: the checkpoint's files of the agent (written by :func:`sac_bytes`' caller, read by :func:`load_sac`)
+AGENT_FILES = (_AGENT_FILE, _REPLAY_FILE)
 
 
 class EarlyStopping:
@@ -66,15 +70,19 @@ def new_sac(ctx, env: Any):
     return agent
 
 
-def save_sac(ctx) -> None:
-    """Write the agent and its replay buffer into the checkpoint (atomically); nothing without an agent."""
-    if ctx.agent is None:
-        return
-    path = ctx.rd.path
-    ctx.agent.save(path / "checkpoint" / "sac.tmp.zip")
-    (path / "checkpoint" / "sac.tmp.zip").replace(path / _AGENT_FILE)
-    ctx.agent.save_replay_buffer(path / "checkpoint" / "replay.tmp.pkl")
-    (path / "checkpoint" / "replay.tmp.pkl").replace(path / _REPLAY_FILE)
+class _Capture(io.BytesIO):
+    """A buffer stable-baselines3 can write into and close (its savers close the file they are given)."""
+
+    def close(self) -> None:
+        pass
+
+
+def sac_bytes(agent: Any) -> dict[str, bytes]:
+    """The checkpoint files of ``agent``: the agent (with its optimisers) and its replay buffer."""
+    zipped, replay = _Capture(), _Capture()
+    agent.save(zipped)
+    agent.save_replay_buffer(replay)
+    return {_AGENT_FILE: zipped.getvalue(), _REPLAY_FILE: replay.getvalue()}
 
 
 def load_sac(ctx, env: Any):

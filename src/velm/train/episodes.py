@@ -1,5 +1,6 @@
 """Real-environment episodes, recorded with their transitions and counters: episodes a method drives itself
-(random, shielded) and episodes a stable-baselines3 agent drives while it learns."""
+(random, shielded) and episodes a stable-baselines3 agent drives while it learns (one ``learn`` call per episode,
+from a reset with the episode's seed, so that an episode depends only on what a checkpoint holds)."""
 
 from __future__ import annotations
 
@@ -10,8 +11,9 @@ import gymnasium as gym
 import numpy as np
 
 from velm.benchmarks.rollout import Transitions
+from velm.errors import ConfigError
 
-__all__ = ["EpisodeResult", "run_episode", "random_episodes", "AgentEpisodeRecorder"]
+__all__ = ["EpisodeResult", "run_episode", "random_episodes", "agent_episode"]
 
 
 @dataclass
@@ -76,17 +78,33 @@ def random_episodes(ctx, episodes: int, phase: str = "random", after_each: Calla
             after_each()
 
 
-class AgentEpisodeRecorder:
-    """Turns stable-baselines3's step callbacks in the real env (one env) into recorded real episodes; the
-    callback stops the agent's ``learn`` once ``episodes`` episodes are recorded."""
+def agent_episode(agent, horizon: int, seed: int, episode_index: int) -> EpisodeResult:
+    """One real episode that the stable-baselines3 ``agent`` plays while it learns (its ``learn`` for one
+    episode's steps, training after each step as usual). The agent's single real environment is reset with
+    ``seed`` first, so the episode depends only on the agent, its replay buffer, the random generators and the
+    seed (what a checkpoint holds): a run resumed between two episodes plays the next one as the uninterrupted
+    run does. An episode that ends before ``horizon`` (an environment that terminates) keeps its last
+    transition and stops there."""
+    venv = agent.get_env()
+    if venv is None or venv.num_envs != 1:
+        raise ConfigError("the SAC baseline learns in exactly one real environment")
+    rec = _Recorder(agent.num_timesteps + horizon)
+    venv.seed(seed)
+    agent._last_obs = None            # stable-baselines3 starts a learn call with a reset when it has no last obs
+    agent.learn(total_timesteps=horizon, reset_num_timesteps=False, callback=rec.callback(), progress_bar=False)
+    if not rec.done:
+        raise ConfigError(f"the real environment did not end its episode within the card's horizon {horizon}")
+    tr = Transitions(np.array(rec.S), np.array(rec.A), np.array(rec.S2), np.full(len(rec.S), episode_index),
+                     np.array(rec.T), np.array(rec.R, dtype=float), np.array(rec.U, dtype=bool))
+    return EpisodeResult(rec.ret, rec.unsafe, len(rec.S), 0, 0, tr)
 
-    def __init__(self, ctx, episodes: int, phase: str):
-        self.ctx, self.episodes, self.phase = ctx, episodes, phase
-        self.written = 0
-        self._clear()
 
-    def _clear(self) -> None:
-        self.ret, self.unsafe, self.steps = 0.0, 0, 0
+class _Recorder:
+    """The steps of one episode, from stable-baselines3's step callbacks in a single real environment."""
+
+    def __init__(self, target_timesteps: int):
+        self.target, self.done = target_timesteps, False
+        self.ret, self.unsafe = 0.0, 0
         self.S, self.A, self.S2, self.T, self.R, self.U = [], [], [], [], [], []
 
     def callback(self):
@@ -96,33 +114,30 @@ class AgentEpisodeRecorder:
 
         class _Callback(BaseCallback):
             def _on_step(self) -> bool:
-                info = self.locals["infos"][0]
-                new_obs = self.locals["new_obs"][0]
-                s2 = info.get("terminal_observation", new_obs)
+                loc = self.locals
+                info = loc["infos"][0]
+                s2 = info.get("terminal_observation", loc["new_obs"][0])
                 # SB3 updates _last_obs after the callback: here it is still the state the action was taken in
-                rec.step(self.model._last_obs[0], info["action"], s2, float(self.locals["rewards"][0]),
-                         bool(info["unsafe"]))
-                if self.locals["dones"][0]:
-                    rec.flush()
-                return rec.written < rec.episodes
+                rec.step(self.model._last_obs[0], info["action"], s2, float(loc["rewards"][0]), bool(info["unsafe"]))
+                if not loc["dones"][0]:
+                    return True
+                rec.done = True
+                if self.model.num_timesteps < rec.target:
+                    # ended before the horizon: store the last transition (SB3 stores it only after a callback
+                    # that continues) and stop, so that the next learn call starts the next episode afresh
+                    self.model._store_transition(loc["replay_buffer"], loc["buffer_actions"], loc["new_obs"],
+                                                 loc["rewards"], loc["dones"], loc["infos"])
+                    return False
+                return True
 
         return _Callback()
 
     def step(self, s, a, s2, r: float, unsafe: bool) -> None:
+        self.T.append(len(self.S))
         self.S.append(np.asarray(s, dtype=float))
         self.A.append(np.asarray(a, dtype=float))
         self.S2.append(np.asarray(s2, dtype=float))
-        self.T.append(self.steps)
         self.R.append(r)
         self.U.append(unsafe)
         self.ret += r
         self.unsafe += int(unsafe)
-        self.steps += 1
-
-    def flush(self) -> None:
-        k = self.ctx.state.episodes_done
-        tr = Transitions(np.array(self.S), np.array(self.A), np.array(self.S2), np.full(len(self.S), k),
-                         np.array(self.T), np.array(self.R), np.array(self.U, dtype=bool))
-        self.ctx.record_episode(EpisodeResult(self.ret, self.unsafe, self.steps, 0, 0, tr), self.phase)
-        self.written += 1
-        self._clear()

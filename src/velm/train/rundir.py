@@ -2,8 +2,9 @@
 
 Every file that a resume relies on is written atomically (temporary file + ``os.replace``) and appended rows are
 flushed and fsynced, so a run killed at any point (SIGKILL included) leaves a consistent directory: the last
-checkpoint names how many rows of ``metrics.csv`` and ``epochs.csv`` belong to it, and a resume truncates any
-rows written after it and redoes that work.
+checkpoint (:mod:`velm.train.manifest`) names the rows of ``metrics.csv`` and ``epochs.csv`` that belong to it,
+and a resume truncates any rows written after it and redoes that work. A directory that cannot be written (a
+file, read-only, full) is a :class:`~velm.errors.RunDirectoryError` naming the path, before or when writing.
 """
 
 from __future__ import annotations
@@ -19,9 +20,9 @@ import secrets
 from pathlib import Path
 from typing import Any, Mapping
 
-from velm.errors import ConfigError
+from velm.errors import ConfigError, RunDirectoryError
 
-__all__ = ["RunDir", "METRICS_COLUMNS", "EPOCH_COLUMNS", "versions"]
+__all__ = ["RunDir", "METRICS_COLUMNS", "EPOCH_COLUMNS", "versions", "json_default"]
 
 #: one row per REAL episode (model episodes never appear here)
 METRICS_COLUMNS = [
@@ -48,13 +49,57 @@ def versions() -> dict[str, str]:
     return out
 
 
+def _write_error(path: Path, exc: OSError) -> RunDirectoryError:
+    return RunDirectoryError(f"cannot write {path}: {exc.strerror or exc} (is the file system full or read-only?); "
+                             "the run's last checkpoint is kept, resume it once the directory is writable")
+
+
 def _atomic_write(path: Path, text: str) -> None:
     tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as exc:
+        try:
+            tmp.unlink(missing_ok=True)
+        except OSError:
+            pass
+        raise _write_error(path, exc) from None
+
+
+def _append_line(path: Path, text: str) -> None:
+    """Append ``text`` and fsync; a failed write is cut back to the old end (never a half row)."""
+    try:
+        with open(path, "a") as f:
+            end = f.tell()
+            try:
+                f.write(text)
+                f.flush()
+                os.fsync(f.fileno())
+            except OSError:
+                f.truncate(end)
+                raise
+    except OSError as exc:
+        raise _write_error(path, exc) from None
+
+
+def usable_root(root: str | Path, what: str = "--out") -> Path:
+    """``root`` as a directory velm can create run directories in (created if needed), else a RunDirectoryError
+    saying why not: a file, not writable, or not creatable."""
+    root = Path(root)
+    if root.exists() and not root.is_dir():
+        raise RunDirectoryError(f"{what} {root} is a file, not a directory; give a directory")
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise RunDirectoryError(f"{what} {root}: cannot create the directory: {exc.strerror or exc}") from None
+    if not os.access(root, os.W_OK | os.X_OK):
+        raise RunDirectoryError(f"{what} {root} is not writable (read-only file system or no permission); "
+                                "give a writable directory")
+    return root
 
 
 class RunDir:
@@ -62,8 +107,11 @@ class RunDir:
 
     def __init__(self, path: Path):
         self.path = Path(path)
-        for sub in ("models", "controllers", "checkpoint", "plots"):
-            (self.path / sub).mkdir(parents=True, exist_ok=True)
+        try:
+            for sub in ("models", "controllers", "checkpoint", "plots"):
+                (self.path / sub).mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise _write_error(self.path / sub, exc) from None
 
     # ------------------------------------------------------------------ creation
     @classmethod
@@ -71,8 +119,7 @@ class RunDir:
         """A fresh directory ``root/<label>-<time>-<random>``; concurrent runs get different names. The label
         (from a card's name) is reduced to letters, digits and ``_.+-``, so that the directory stays in root."""
         label = re.sub(r"[^A-Za-z0-9_.+-]", "_", label).lstrip(".") or "run"
-        root = Path(root)
-        root.mkdir(parents=True, exist_ok=True)
+        root = usable_root(root)
         stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
         for _ in range(100):
             p = root / f"{label}-{stamp}-{secrets.token_hex(3)}"
@@ -80,6 +127,8 @@ class RunDir:
                 p.mkdir()  # atomic: fails if another process took the name
             except FileExistsError:
                 continue
+            except OSError as exc:
+                raise _write_error(p, exc) from None
             return cls._initialised(p)
         raise ConfigError(f"could not create a unique run directory under {root}")
 
@@ -87,26 +136,39 @@ class RunDir:
     def create_at(cls, path: str | Path) -> "RunDir":
         """A fresh run directory at exactly ``path`` (an experiment's cell); fails if it already holds files."""
         p = Path(path)
-        p.parent.mkdir(parents=True, exist_ok=True)
+        usable_root(p.parent, "the directory")
         try:
             p.mkdir()
         except FileExistsError:
+            if not p.is_dir():
+                raise RunDirectoryError(f"{p} is a file, not a run directory") from None
             if any(p.iterdir()):
                 raise ConfigError(f"{p} already exists and is not empty; resume it instead") from None
+        except OSError as exc:
+            raise _write_error(p, exc) from None
         return cls._initialised(p)
 
     @classmethod
     def _initialised(cls, p: Path) -> "RunDir":
-        """A new run directory with the CSV headers and an empty event log."""
-        rd = cls(p)
-        for name, cols in (("metrics.csv", METRICS_COLUMNS), ("epochs.csv", EPOCH_COLUMNS)):
-            _atomic_write(p / name, ",".join(cols) + "\n")
-        (p / "events.jsonl").touch()
+        """A new run directory with the CSV headers and an empty event log; removed again when it cannot be
+        written (it holds nothing yet), so that no half-made directory is left to resume."""
+        try:
+            rd = cls(p)
+            for name, cols in (("metrics.csv", METRICS_COLUMNS), ("epochs.csv", EPOCH_COLUMNS)):
+                _atomic_write(p / name, ",".join(cols) + "\n")
+            _append_line(p / "events.jsonl", "")
+        except RunDirectoryError:
+            import shutil
+
+            shutil.rmtree(p, ignore_errors=True)
+            raise
         return rd
 
     @classmethod
     def open(cls, path: str | Path) -> "RunDir":
         p = Path(path)
+        if not p.is_dir():
+            raise RunDirectoryError(f"{p} is not a directory (no run to resume there)")
         if not (p / "config.json").is_file():
             raise ConfigError(f"{p} is not a velm run directory (no config.json)")
         return cls(p)
@@ -117,7 +179,23 @@ class RunDir:
         _atomic_write(self.path / "config.json", json.dumps(d, indent=2))
 
     def read_config(self) -> dict:
-        return json.loads((self.path / "config.json").read_text())
+        """config.json, verified against the checkpoint manifest (when the run has one) and its structure checked
+        (a ``config`` and a ``card`` object); a damaged file is a RunDirectoryError naming it."""
+        from velm.train import manifest
+
+        path = self.path / "config.json"
+        m = manifest.load(self.path)
+        if m is not None and "config.json" in m["files"]:
+            manifest.verify_file(self.path, "config.json", m["files"]["config.json"], roll_forward=False)
+        try:
+            d = json.loads(path.read_bytes().decode("utf-8"))
+        except OSError as exc:
+            raise RunDirectoryError(f"cannot read {path}: {exc.strerror or exc}") from None
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise RunDirectoryError(f"{path} is corrupt or truncated (not JSON: {exc}); not used") from None
+        if not (isinstance(d, dict) and isinstance(d.get("config"), dict) and isinstance(d.get("card"), dict)):
+            raise RunDirectoryError(f"{path} is not a velm run configuration (needs 'config' and 'card' objects)")
+        return d
 
     # ------------------------------------------------------------------ rows
     def _append(self, name: str, columns: list[str], row: Mapping[str, Any]) -> None:
@@ -128,10 +206,7 @@ class RunDir:
         csv.DictWriter(buf, fieldnames=columns, lineterminator="\n").writerow(
             {k: _fmt(row.get(k, "")) for k in columns}
         )
-        with open(self.path / name, "a") as f:
-            f.write(buf.getvalue())
-            f.flush()
-            os.fsync(f.fileno())
+        _append_line(self.path / name, buf.getvalue())
 
     def append_metrics(self, row: Mapping[str, Any]) -> None:
         self._append("metrics.csv", METRICS_COLUMNS, row)
@@ -143,35 +218,41 @@ class RunDir:
         with open(self.path / name, newline="") as f:
             return list(csv.DictReader(f))
 
-    def truncate_rows(self, name: str, keep: int) -> int:
-        """Keep the header and the first ``keep`` complete rows; return how many rows were dropped."""
-        with open(self.path / name) as f:
-            lines = f.read().split("\n")
-        header, body = lines[0], [ln for ln in lines[1:] if ln]
-        # a row cut by a kill has no newline at the end: csv rows here never contain newlines
-        dropped = max(0, len(body) - keep)
-        _atomic_write(self.path / name, "\n".join([header, *body[:keep]]) + "\n")
+    def keep_bytes(self, name: str, size: int) -> int:
+        """Keep the first ``size`` bytes of ``name`` (the rows a checkpoint committed); return how many rows were
+        dropped after them (a row cut by a kill counts as one)."""
+        data = (self.path / name).read_bytes()
+        tail = data[size:]
+        dropped = tail.count(b"\n") + (0 if not tail or tail.endswith(b"\n") else 1)
+        if tail:
+            _atomic_write(self.path / name, data[:size].decode("utf-8"))
+        return dropped
+
+    def reset_rows(self, name: str, columns: list[str]) -> int:
+        """Only the header of ``name`` (a run resumed before its first checkpoint); return the rows dropped."""
+        try:
+            dropped = sum(1 for ln in (self.path / name).read_bytes().split(b"\n")[1:] if ln)
+        except OSError:
+            dropped = 0
+        _atomic_write(self.path / name, ",".join(columns) + "\n")
         return dropped
 
     def event(self, kind: str, **data: Any) -> None:
         """One line of ``events.jsonl``."""
         line = json.dumps({"time": _dt.datetime.now().isoformat(timespec="seconds"), "event": kind, **data},
-                          default=_json_default)
-        with open(self.path / "events.jsonl", "a") as f:
-            f.write(line + "\n")
-            f.flush()
-            os.fsync(f.fileno())
+                          default=json_default)
+        _append_line(self.path / "events.jsonl", line + "\n")
 
     # ------------------------------------------------------------------ files
     def write_json(self, relpath: str, obj: Any) -> Path:
         p = self.path / relpath
-        p.parent.mkdir(parents=True, exist_ok=True)
-        _atomic_write(p, json.dumps(obj, default=_json_default))
+        _mkdir(p.parent)
+        _atomic_write(p, json.dumps(obj, default=json_default))
         return p
 
     def write_text(self, relpath: str, text: str) -> Path:
         p = self.path / relpath
-        p.parent.mkdir(parents=True, exist_ok=True)
+        _mkdir(p.parent)
         _atomic_write(p, text)
         return p
 
@@ -182,6 +263,13 @@ class RunDir:
         return (self.path / relpath).exists()
 
 
+def _mkdir(p: Path) -> None:
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise _write_error(p, exc) from None
+
+
 def _fmt(v: Any) -> Any:
     if isinstance(v, float):
         return repr(v)
@@ -190,7 +278,7 @@ def _fmt(v: Any) -> Any:
     return v
 
 
-def _json_default(o: Any) -> Any:
+def json_default(o: Any) -> Any:
     import numpy as np
 
     if isinstance(o, np.ndarray):
