@@ -33,6 +33,8 @@ MANIFEST = "checkpoint/manifest.json"
 _VERSION = 1
 #: the metrics files whose committed rows the manifest records
 ROW_FILES = ("metrics.csv", "epochs.csv")
+#: files that may change between two checkpoints: the manifest records that they exist, a resume checks them
+CHECKED_GLOBS = ("controllers/latest.json", "trajectories/*.npz")
 
 
 def digest(data: bytes) -> dict:
@@ -97,7 +99,10 @@ def commit(root: Path, new: Mapping[str, bytes], kept: Iterable[str], previous: 
         elif (root / rel).is_file():
             files[rel] = digest(_read(root, rel))
     rows = {name: rows_record(root, name) for name in ROW_FILES}
-    text = json.dumps({"version": _VERSION, "files": files, "rows": rows}, indent=1).encode()
+    present = sorted(str(p.relative_to(root)) for g in CHECKED_GLOBS for p in root.glob(g)
+                     if not p.name.startswith("."))
+    body = {"version": _VERSION, "files": files, "rows": rows, "present": present}
+    text = json.dumps({**body, "self_sha256": _self_digest(body)}, indent=1).encode()
     tmp = root / pending_name(MANIFEST)
     write_bytes(tmp, text)
     try:
@@ -108,6 +113,11 @@ def commit(root: Path, new: Mapping[str, bytes], kept: Iterable[str], previous: 
         _fsync_dir(root / "checkpoint")
     except OSError as exc:
         raise _write_error(root / MANIFEST, exc) from None
+
+
+def _self_digest(body: Mapping) -> str:
+    """The manifest's digest of its own content (so that a damaged manifest is never used either)."""
+    return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
 
 
 def load(root: Path) -> dict | None:
@@ -122,9 +132,10 @@ def load(root: Path) -> dict | None:
     try:
         m = json.loads(p.read_bytes().decode("utf-8"))
         ok = (isinstance(m, dict) and m.get("version") == _VERSION and isinstance(m.get("files"), dict)
-              and isinstance(m.get("rows"), dict)
+              and isinstance(m.get("rows"), dict) and isinstance(m.get("present"), list)
               and all(isinstance(v, dict) and isinstance(v.get("size"), int) and isinstance(v.get("sha256"), str)
-                      for v in [*m["files"].values(), *m["rows"].values()]))
+                      for v in [*m["files"].values(), *m["rows"].values()])
+              and m.get("self_sha256") == _self_digest({k: v for k, v in m.items() if k != "self_sha256"}))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError):
         ok = False
     if not ok:
@@ -184,21 +195,25 @@ def verify(root: Path) -> dict | None:
         if name not in m["rows"]:
             raise RunDirectoryError(f"{root / MANIFEST} does not record the rows of {name}; not used")
         check_rows(root, name, m["rows"][name])
-    _check_structure(root)
+    _check_structure(root, m["present"])
     return m
 
 
-def _check_structure(root: Path) -> None:
-    """The files that may change between checkpoints: controllers/latest.json parses, trajectories load."""
+def _check_structure(root: Path, present: list[str]) -> None:
+    """The files that may change between checkpoints: each one the checkpoint saw still exists,
+    controllers/latest.json is a copy of one of the epochs' controllers, every trajectory archive loads."""
     import numpy as np
 
+    for rel in present:
+        if not (root / rel).is_file():
+            raise RunDirectoryError(f"{root / rel} is missing: the checkpoint needs it (it was deleted or moved); "
+                                    "the run cannot be resumed from it")
     latest = root / "controllers" / "latest.json"
     if latest.exists():
-        try:
-            if not isinstance(json.loads(latest.read_bytes().decode("utf-8")), dict):
-                raise ValueError("not an object")
-        except (ValueError, UnicodeDecodeError) as exc:
-            raise RunDirectoryError(f"{latest} is corrupt or truncated ({exc}); the file is not used") from None
+        text = latest.read_bytes()
+        if not any(p.read_bytes() == text for p in (root / "controllers").glob("epoch_*.json")):
+            raise RunDirectoryError(f"{latest} is corrupt or truncated: it is none of the epochs' verified "
+                                    "controllers (controllers/epoch_<k>.json); the file is not used")
     for p in sorted((root / "trajectories").glob("*.npz")) if (root / "trajectories").is_dir() else []:
         if p.name.startswith("."):
             continue

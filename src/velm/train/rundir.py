@@ -175,8 +175,17 @@ class RunDir:
 
     # ------------------------------------------------------------------ config
     def write_config(self, config: Mapping[str, Any], extra: Mapping[str, Any] | None = None) -> None:
+        """Write config.json (once, when the run is created); when that fails (a full disk) the new directory is
+        removed again, so that nothing without a configuration is left to resume."""
         d = {"config": dict(config), "versions": versions(), **(extra or {})}
-        _atomic_write(self.path / "config.json", json.dumps(d, indent=2))
+        try:
+            _atomic_write(self.path / "config.json", json.dumps(d, indent=2))
+        except RunDirectoryError:
+            if not (self.path / "checkpoint" / "manifest.json").exists():
+                import shutil
+
+                shutil.rmtree(self.path, ignore_errors=True)
+            raise
 
     def read_config(self) -> dict:
         """config.json, verified against the checkpoint manifest (when the run has one) and its structure checked
