@@ -209,3 +209,58 @@ def test_a_full_file_system_mid_run_is_a_clear_error_and_the_run_resumes_later(t
     assert len(dirs) == 1
     resumed = train(resume=dirs[0], plots=False)
     assert resumed.metrics == whole.metrics
+
+
+# ------------------------------------------------------------------------- a real full or read-only file system
+@pytest.fixture
+def tiny_fs(tmp_path):
+    """A 48 KiB tmpfs (root only; skipped elsewhere), unmounted afterwards."""
+    import subprocess
+
+    mnt = tmp_path / "mnt"
+    mnt.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=48k", "tmpfs", str(mnt)], capture_output=True).returncode:
+        pytest.skip("cannot mount a tmpfs here (needs root)")
+    try:
+        yield mnt
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
+
+
+def _cli(*args: str):
+    import os
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "-m", "velm.cli", *args], capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "OMP_NUM_THREADS": "1", "COLUMNS": "300"})
+
+
+def test_a_full_tmpfs_is_a_clear_error_and_the_run_resumes_once_there_is_room(tiny_fs, tmp_path):
+    import subprocess
+
+    sets = ["--set", "card.horizon=40", "--set", "real_episodes=12", "--set", "random_episodes=12"]
+    whole = _cli("train", "pendulum", "--seed", "4", "--out", str(tmp_path / "whole"), *sets)
+    assert whole.returncode == 0, whole.stderr
+    full = _cli("train", "pendulum", "--seed", "4", "--out", str(tiny_fs), *sets)
+    assert full.returncode == 2 and "No space left on device" in full.stdout, full.stdout + full.stderr
+    assert "Traceback" not in full.stdout + full.stderr
+    dirs = list(tiny_fs.iterdir())
+    subprocess.run(["mount", "-o", "remount,size=8m", str(tiny_fs)], check=True)
+    if not dirs:     # the disk was full before config.json: nothing was left
+        return
+    resumed = _cli("train", "--resume", str(dirs[0]))
+    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
+    reference = next((tmp_path / "whole").iterdir())
+    assert (dirs[0] / "metrics.csv").read_bytes() == (reference / "metrics.csv").read_bytes()
+
+
+def test_a_read_only_file_system_is_a_clear_error(tiny_fs):
+    import subprocess
+
+    subprocess.run(["mount", "-o", "remount,ro", str(tiny_fs)], check=True)
+    res = _cli("train", "pendulum", "--out", str(tiny_fs / "runs"), "--set", "real_episodes=1",
+               "--set", "random_episodes=1")
+    assert res.returncode == 2 and "Read-only file system" in res.stdout, res.stdout + res.stderr
+    res = _cli("train", "pendulum", "--out", str(tiny_fs), "--set", "real_episodes=1", "--set", "random_episodes=1")
+    assert res.returncode == 2 and "not writable" in res.stdout, res.stdout + res.stderr
