@@ -1,5 +1,5 @@
 """Faults: ``velm train`` killed with SIGKILL at random moments and resumed each time ends with the same
-metrics.csv, byte for byte, as the run that was never interrupted."""
+metrics.csv, byte for byte, as the run that was never interrupted (velm and the SAC baseline)."""
 
 from __future__ import annotations
 
@@ -21,43 +21,51 @@ SETTINGS = {
     "sac.batch_size": 64, "sac.net_arch": "32,32", "distill.max_iters": 5, "distill.max_seconds": 10_000,
     "distill.rollouts": 20,
 }
+# the SAC baseline: every real episode is one learn call, committed with the agent and its replay buffer
+SAC_SETTINGS = {
+    "card.horizon": 40, "real_episodes": 10, "episodes_per_epoch": 3, "max_epochs": 4, "sac.learning_starts": 60,
+    "sac.batch_size": 64, "sac.net_arch": "32,32", "sac.buffer_size": 2000,
+}
+METHODS = {"velm": SETTINGS, "sac": SAC_SETTINGS}
 ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
 
 
-def _command(out: Path, resume: Path | None = None) -> list[str]:
+def _command(out: Path, resume: Path | None = None, method: str = "velm") -> list[str]:
     if resume is not None:
         return [sys.executable, "-m", "velm.cli", "train", "--resume", str(resume)]
-    args = [sys.executable, "-m", "velm.cli", "train", "pendulum", "--out", str(out), "--seed", "1"]
-    for k, v in SETTINGS.items():
+    args = [sys.executable, "-m", "velm.cli", "train", "pendulum", "--out", str(out), "--seed", "1",
+            "--method", method]
+    for k, v in METHODS[method].items():
         args += ["--set", f"{k}={v}"]
     return args
 
 
-def _run_to_end(out: Path, resume: Path | None = None) -> None:
-    subprocess.run(_command(out, resume), env=ENV, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                   timeout=600)
+def _run_to_end(out: Path, resume: Path | None = None, method: str = "velm") -> None:
+    subprocess.run(_command(out, resume, method), env=ENV, check=True, stdout=subprocess.DEVNULL,
+                   stderr=subprocess.PIPE, timeout=600)
 
 
-def _killed_run(out: Path, delays: list[float]) -> Path:
+def _killed_run(out: Path, delays: list[float], method: str = "velm") -> Path:
     """Start the run, SIGKILL it after each delay (resuming it in between), then let it finish."""
     run_dir = None
+    pattern = f"pendulum-{method}-s1-*"
     for delay in delays:
-        proc = subprocess.Popen(_command(out, run_dir), env=ENV, stdout=subprocess.DEVNULL,
+        proc = subprocess.Popen(_command(out, run_dir, method), env=ENV, stdout=subprocess.DEVNULL,
                                 stderr=subprocess.DEVNULL)
         try:
             proc.wait(timeout=delay)
         except subprocess.TimeoutExpired:
             proc.send_signal(signal.SIGKILL)
             proc.wait()
-        dirs = [d for d in out.glob("pendulum-velm-s1-*") if (d / "config.json").exists()]
+        dirs = [d for d in out.glob(pattern) if (d / "config.json").exists()]
         if run_dir is None and dirs:
             run_dir = dirs[0]
         elif run_dir is None:             # killed before its run directory held a config: start afresh
-            for d in out.glob("pendulum-velm-s1-*"):
+            for d in out.glob(pattern):
                 _remove(d)
     if run_dir is None:
-        _run_to_end(out)
-        run_dir = next(out.glob("pendulum-velm-s1-*"))
+        _run_to_end(out, method=method)
+        run_dir = next(out.glob(pattern))
     else:
         _run_to_end(out, run_dir)
     return run_dir
@@ -69,14 +77,14 @@ def _remove(d: Path) -> None:
     shutil.rmtree(d, ignore_errors=True)
 
 
-def _check(tmp_path: Path, kills: int, seed: int) -> None:
-    _run_to_end(tmp_path / "whole")
-    reference = next((tmp_path / "whole").glob("pendulum-velm-s1-*"))
+def _check(tmp_path: Path, kills: int, seed: int, method: str = "velm") -> None:
+    _run_to_end(tmp_path / "whole", method=method)
+    reference = next((tmp_path / "whole").glob(f"pendulum-{method}-s1-*"))
     t0 = time.perf_counter()
-    _run_to_end(tmp_path / "timing")
+    _run_to_end(tmp_path / "timing", method=method)
     seconds = time.perf_counter() - t0
     delays = list(np.random.default_rng(seed).uniform(0.15, 0.9, size=kills) * seconds)
-    killed = _killed_run(tmp_path / "killed", delays)
+    killed = _killed_run(tmp_path / "killed", delays, method)
     assert (killed / "metrics.csv").read_bytes() == (reference / "metrics.csv").read_bytes()
     events = [json.loads(x)["event"] for x in (killed / "events.jsonl").read_text().splitlines()]
     assert events.count("resume") >= 1 and events[-1] == "finished"   # at least one kill hit the live run
@@ -86,6 +94,15 @@ def test_kills_at_random_moments_lose_and_change_nothing(tmp_path):
     _check(tmp_path, kills=2, seed=0)
 
 
+def test_kills_of_the_sac_baseline_lose_and_change_nothing(tmp_path):
+    _check(tmp_path, kills=2, seed=2, method="sac")
+
+
 @pytest.mark.slow
 def test_ten_kills_at_random_moments(tmp_path):
     _check(tmp_path, kills=10, seed=1)
+
+
+@pytest.mark.slow
+def test_ten_kills_of_the_sac_baseline(tmp_path):
+    _check(tmp_path, kills=10, seed=3, method="sac")

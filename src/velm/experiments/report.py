@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import csv
 import json
+import logging
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -16,7 +18,9 @@ import numpy as np
 
 from velm.errors import ConfigError
 
-__all__ = ["report", "PAPER_TABLE1", "PAPER_TABLE2"]
+__all__ = ["report", "episode_index_problems", "PAPER_TABLE1", "PAPER_TABLE2"]
+
+log = logging.getLogger(__name__)
 
 #: shared/benchmarks.md: the paper's Table 1 (VELM / SPICE intervention rates)
 PAPER_TABLE1 = {"pendulum": (0.07, 0.00), "acc": (0.23, 0.78), "obstacle": (0.11, 0.70),
@@ -42,6 +46,27 @@ class _Cell:
     metrics: list[dict]
     epochs: list[dict]
     summary: dict
+    name: str = ""
+
+
+def episode_index_problems(metrics: list[dict]) -> str:
+    """What is wrong with the episode indices of a run's metrics rows ('' when they are 0, 1, ..., n-1)."""
+    try:
+        idx = [int(m["episode"]) for m in metrics]
+    except (KeyError, TypeError, ValueError):
+        return "its episode column is missing or not integer"
+    if idx == list(range(len(idx))):
+        return ""
+    dup = sorted(k for k, n in Counter(idx).items() if n > 1)
+    missing = sorted(set(range(max(idx, default=-1) + 1)) - set(idx))
+    parts = []
+    if dup:
+        parts.append(f"duplicated episode indices {dup[:10]}")
+    if missing:
+        parts.append(f"missing episode indices {missing[:10]}")
+    if not parts:
+        parts.append("episode indices out of order")
+    return ", ".join(parts) + f" ({len(idx)} rows)"
 
 
 def _read(path: Path) -> list[_Cell]:
@@ -55,7 +80,7 @@ def _read(path: Path) -> list[_Cell]:
         with open(d / "epochs.csv", newline="") as f:
             epochs = list(csv.DictReader(f))
         cells.append(_Cell(cfg["card"]["name"], cfg["config"]["method"], int(cfg["config"]["seed"]), metrics,
-                           epochs, json.loads((d / "summary.json").read_text())))
+                           epochs, json.loads((d / "summary.json").read_text()), d.name))
     return cells
 
 
@@ -195,7 +220,16 @@ def report(path: str | Path) -> Path:
             w.writerow([r["benchmark"], r["method"], r["model_s"], r["network_s"], r["shield_s"], *p])
 
     totals = {m: sum(r["_unsafe_after"] for r in rows if r["method"] == m) for m in methods}
-    lines = [f"# Experiment report: {path.name}", "",
+    warnings = [f"cell {c.name}: {p}" for c in cells if (p := episode_index_problems(c.metrics))]
+    for w_ in warnings:
+        log.warning("velm report: %s; its numbers are not trustworthy", w_)
+    lines = [f"# Experiment report: {path.name}", ""]
+    if warnings:
+        lines += ["## Warning: cells whose metrics have duplicated or missing episodes", "",
+                  "These cells were written inconsistently (e.g. by two drivers at once, or edited); the "
+                  "aggregates below include them as they are. Re-run them.", ""]
+        lines += [f"- {w_}" for w_ in warnings] + [""]
+    lines += [
              f"{len(cells)} finished runs: benchmarks {', '.join(groups)}; methods {', '.join(methods)}; "
              f"seeds per cell: {sorted({c.seed for c in cells})}. Values are mean [min, max] over seeds; returns and "
              "unsafe steps count real episodes only. For sac, every episode is after epoch 0 (SB3's own "

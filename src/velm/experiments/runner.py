@@ -4,6 +4,10 @@ Backends: ``local`` (a process pool sized to the cores, each run single-threaded
 cell, against a running cluster given by address, or a local instance started for the experiment). A cell that
 fails is retried (``retries`` times, default once); a grid can be resumed: finished cells are never re-run and
 a cell killed half-way continues from its own last checkpoint.
+
+Local workers end with their driver: on Linux the kernel kills them when it dies (``PR_SET_PDEATHSIG``), and
+every worker also polls its parent once a second, so a driver killed with SIGKILL leaves no orphan worker
+behind; the next driver resumes each cell from its own last checkpoint.
 """
 
 from __future__ import annotations
@@ -13,6 +17,9 @@ import json
 import logging
 import os
 import shutil
+import signal
+import sys
+import threading
 import time
 import traceback
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -72,6 +79,49 @@ def cell_finished(cell_dir: Path) -> bool:
     return bool(state.get("finished")) and (cell_dir / "summary.json").is_file()
 
 
+#: seconds between two checks of a worker that its driver is still alive
+_PARENT_POLL_S = 1.0
+#: how long a cell waits for a run directory still locked by a worker of a driver that just died
+_LOCK_WAIT_S = 30.0
+
+
+def _end_with_driver(driver_pid: int) -> None:
+    """Make this worker process end when its driver ``driver_pid`` does (the pool's initializer)."""
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL, 0, 0, 0)   # 1 = PR_SET_PDEATHSIG
+        except (OSError, AttributeError):   # no libc prctl: the poll below still ends the worker
+            pass
+    if os.getppid() != driver_pid:          # the driver died before the request above took effect
+        os._exit(1)
+
+    def watch() -> None:
+        while True:
+            time.sleep(_PARENT_POLL_S)
+            if os.getppid() != driver_pid:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="velm-driver-watch", daemon=True).start()
+
+
+def _wait_for_cell(d: Path, seconds: float = _LOCK_WAIT_S) -> None:
+    """Wait (up to ``seconds``) until no other process holds the cell's run directory: a worker of a driver
+    killed a moment ago may still be ending. After that, ``train`` reports a holder that stays."""
+    if not d.is_dir():
+        return
+    deadline = time.monotonic() + seconds
+    while True:
+        try:
+            with DirectoryLock(d, "run directory"):
+                return
+        except ConfigError:
+            if time.monotonic() > deadline:
+                return
+            time.sleep(0.2)
+
+
 def _run_cell(cell_dict: dict, cell_dir: str) -> dict:
     """Run (or continue) one cell in this process, single-threaded. Returns a JSON-able outcome."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -80,6 +130,7 @@ def _run_cell(cell_dict: dict, cell_dir: str) -> dict:
 
     t0 = time.perf_counter()
     d = Path(cell_dir)
+    _wait_for_cell(d)
     if d.exists() and not (d / "config.json").is_file():
         shutil.rmtree(d)  # killed before its config was written: nothing of value inside
     try:
@@ -115,7 +166,8 @@ def _local_backend(jobs: list[tuple[Cell, Path]], workers: int, submit_done: Cal
     import multiprocessing as mp
 
     ctx = mp.get_context("spawn")  # torch and fork do not mix
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_end_with_driver,
+                             initargs=(os.getpid(),)) as pool:
         pending = {}
         queue = list(jobs)
         while queue or pending:

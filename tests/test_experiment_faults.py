@@ -1,0 +1,125 @@
+"""Faults of ``velm experiment``: the driver killed with SIGKILL at random moments takes its workers with it
+(no orphans), and the grid run again resumes to the same per-cell metrics.csv, byte for byte, as a grid that
+was never interrupted. ``velm report`` warns about cells with duplicated or missing episodes."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+MICRO = Path(__file__).resolve().parents[1] / "grids" / "micro.yaml"
+ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
+
+
+def _grid(tmp_path: Path, full: bool) -> tuple[Path, dict]:
+    """grids/micro.yaml (by default one benchmark and one seed of it: its velm and sac cells)."""
+    raw = yaml.safe_load(MICRO.read_text())
+    if not full:
+        raw.update(benchmarks=["pendulum"], seeds=[0])
+    p = tmp_path / "grid.yaml"
+    p.write_text(yaml.safe_dump(raw))
+    return p, raw
+
+
+def _command(grid: Path, out: Path) -> list[str]:
+    return [sys.executable, "-m", "velm.cli", "experiment", str(grid), "--out", str(out), "--workers", "2",
+            "--no-report"]
+
+
+def _children(pid: int) -> set[int]:
+    out = set()
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.add(int(stat.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    """Running (a zombie waiting for its reaper counts as ended)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def _check(tmp_path: Path, kills: int, seed: int, full: bool) -> None:
+    if not Path("/proc/self/stat").exists():
+        pytest.skip("needs /proc to find the workers")
+    grid, raw = _grid(tmp_path, full)
+    t0 = time.perf_counter()
+    subprocess.run(_command(grid, tmp_path / "whole"), env=ENV, check=True, capture_output=True, timeout=900)
+    seconds = time.perf_counter() - t0
+    delays = np.random.default_rng(seed).uniform(0.2, 0.85, size=kills) * seconds
+    seen_workers = 0
+    for delay in delays:
+        proc = subprocess.Popen(_command(grid, tmp_path / "killed"), env=ENV, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.DEVNULL)
+        workers: set[int] = set()
+        end = time.monotonic() + delay
+        while time.monotonic() < end and proc.poll() is None:
+            workers |= _children(proc.pid)
+            time.sleep(0.2)
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        seen_workers += len(workers)
+        deadline = time.monotonic() + 10
+        while any(_alive(w) for w in workers) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert not [w for w in workers if _alive(w)], "workers outlived their killed driver"
+    subprocess.run(_command(grid, tmp_path / "killed"), env=ENV, check=True, capture_output=True, timeout=900)
+    assert seen_workers > 0
+    whole, killed = tmp_path / "whole" / raw["name"] / "cells", tmp_path / "killed" / raw["name"] / "cells"
+    cells = sorted(d.name for d in whole.iterdir())
+    assert cells == sorted(d.name for d in killed.iterdir()) and cells
+    resumes = 0
+    for c in cells:
+        assert (killed / c / "metrics.csv").read_bytes() == (whole / c / "metrics.csv").read_bytes(), c
+        events = [json.loads(x)["event"] for x in (killed / c / "events.jsonl").read_text().splitlines()]
+        resumes += events.count("resume")
+    assert resumes >= 1          # at least one kill hit a cell under way
+
+
+def test_killed_driver_resumes_to_the_same_cells_and_leaves_no_workers(tmp_path):
+    _check(tmp_path, kills=2, seed=0, full=False)
+
+
+@pytest.mark.slow
+def test_five_kills_of_the_micro_grid(tmp_path):
+    _check(tmp_path, kills=5, seed=1, full=True)
+
+
+def test_report_warns_about_duplicated_and_missing_episodes(tmp_path, caplog):
+    from velm.experiments.report import episode_index_problems, report
+    from velm.train import train
+
+    assert episode_index_problems([{"episode": str(k)} for k in range(4)]) == ""
+    rows = [{"episode": str(k)} for k in (0, 1, 3, 2, 4, 3, 5, 4, 5)]
+    assert "duplicated episode indices [3, 4, 5]" in episode_index_problems(rows)
+    assert "missing episode indices [2]" in episode_index_problems([{"episode": "0"}, {"episode": "1"},
+                                                                     {"episode": "3"}])
+    cells = tmp_path / "exp" / "cells"
+    for name in ("ok", "bad"):
+        train("pendulum", "quick", seed=0, method="sac", run_dir=cells / name, plots=False,
+              overrides={"card.horizon": 10, "real_episodes": 2, "random_episodes": 2, "episodes_per_epoch": 2, "max_epochs": 1,
+                         "sac.buffer_size": 500})
+    m = cells / "bad" / "metrics.csv"
+    lines = m.read_text().splitlines()
+    m.write_text("\n".join([*lines, lines[1]]) + "\n")          # episode 0 a second time
+    with caplog.at_level("WARNING"):
+        text = report(tmp_path / "exp").read_text()
+    assert "cell bad: duplicated episode indices [0]" in text and "cell ok" not in text
+    assert any("cell bad" in r.message for r in caplog.records)
