@@ -123,3 +123,17 @@ def test_report_warns_about_duplicated_and_missing_episodes(tmp_path, caplog):
         text = report(tmp_path / "exp").read_text()
     assert "cell bad: duplicated episode indices [0]" in text and "cell ok" not in text
     assert any("cell bad" in r.message for r in caplog.records)
+
+
+def test_an_unusable_experiment_out_is_a_clear_error(tmp_path):
+    from velm.errors import RunDirectoryError
+    from velm.experiments import run
+    from velm.train.lock import DirectoryLock
+
+    grid, _ = _grid(tmp_path, full=False)
+    f = tmp_path / "file"
+    f.write_text("x")
+    with pytest.raises(RunDirectoryError, match="cannot create the directory"):
+        run(grid, f)
+    with pytest.raises(RunDirectoryError, match="cannot lock"):
+        DirectoryLock(tmp_path / "missing").acquire()

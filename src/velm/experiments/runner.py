@@ -30,6 +30,7 @@ from typing import Any, Callable
 from velm.errors import ConfigError
 from velm.experiments.grid import Cell, Grid, check_workers, grid_from_dict, load_grid
 from velm.train.lock import DirectoryLock
+from velm.train.rundir import usable_root
 
 __all__ = ["run", "CellStatus", "CellOutcome", "ExperimentResult", "cell_finished"]
 
@@ -241,8 +242,8 @@ def run(grid: Grid | str | Path | dict, out: str | Path = "experiments", *, back
         grid = grid_from_dict(grid)
     backend = backend or grid.backend
     workers = check_workers(workers) or grid.workers or max(1, os.cpu_count() or 1)
-    root = Path(out) / grid.name
-    (root / "cells").mkdir(parents=True, exist_ok=True)
+    root = usable_root(Path(out) / grid.name, "the experiment directory")
+    usable_root(root / "cells", "the experiment's cells directory")
     with DirectoryLock(root, "experiment directory"):
         return _run_grid(grid, root, backend, workers, progress)
 

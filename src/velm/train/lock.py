@@ -11,7 +11,7 @@ import fcntl
 import os
 from pathlib import Path
 
-from velm.errors import ConfigError
+from velm.errors import ConfigError, RunDirectoryError
 
 __all__ = ["DirectoryLock"]
 
@@ -24,7 +24,11 @@ class DirectoryLock:
         self._file = None
 
     def acquire(self) -> "DirectoryLock":
-        f = open(self.path / ".lock", "a+")
+        try:
+            f = open(self.path / ".lock", "a+")
+        except OSError as exc:
+            raise RunDirectoryError(f"cannot lock the {self.what} {self.path}: {exc.strerror or exc} (is it a "
+                                    "directory on a writable file system?)") from None
         try:
             fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
