@@ -60,9 +60,17 @@ def _check(tmp_path: Path, kills: int, seed: int, full: bool) -> None:
         pytest.skip("needs /proc to find the workers")
     grid, raw = _grid(tmp_path, full)
     t0 = time.perf_counter()
-    subprocess.run(_command(grid, tmp_path / "whole"), env=ENV, check=True, capture_output=True, timeout=900)
+    proc = subprocess.Popen(_command(grid, tmp_path / "whole"), env=ENV, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    startup = None            # until the first cell has its config (the driver and its workers import first)
+    while proc.poll() is None:
+        if startup is None and list((tmp_path / "whole").glob("*/cells/*/config.json")):
+            startup = time.perf_counter() - t0
+        time.sleep(0.05)
+    assert proc.returncode == 0
     seconds = time.perf_counter() - t0
-    delays = np.random.default_rng(seed).uniform(0.2, 0.85, size=kills) * seconds
+    startup = startup or 0.0
+    delays = startup + np.random.default_rng(seed).uniform(0.05, 0.9, size=kills) * (seconds - startup)
     seen_workers = 0
     for delay in delays:
         proc = subprocess.Popen(_command(grid, tmp_path / "killed"), env=ENV, stdout=subprocess.DEVNULL,

@@ -77,13 +77,27 @@ def _remove(d: Path) -> None:
     shutil.rmtree(d, ignore_errors=True)
 
 
+def _timing(out: Path, method: str) -> tuple[float, float]:
+    """Seconds until an uninterrupted run has written its config, and until it ends."""
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(_command(out, None, method), env=ENV, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    startup = None
+    while proc.poll() is None:
+        if startup is None and any((d / "config.json").exists() for d in out.glob("*")):
+            startup = time.perf_counter() - t0
+        time.sleep(0.05)
+    assert proc.returncode == 0
+    seconds = time.perf_counter() - t0
+    return (startup if startup is not None else 0.0), seconds
+
+
 def _check(tmp_path: Path, kills: int, seed: int, method: str = "velm") -> None:
     _run_to_end(tmp_path / "whole", method=method)
     reference = next((tmp_path / "whole").glob(f"pendulum-{method}-s1-*"))
-    t0 = time.perf_counter()
-    _run_to_end(tmp_path / "timing", method=method)
-    seconds = time.perf_counter() - t0
-    delays = list(np.random.default_rng(seed).uniform(0.15, 0.9, size=kills) * seconds)
+    startup, seconds = _timing(tmp_path / "timing", method)
+    # kills at random moments of the run itself (a process also spends its first seconds importing)
+    delays = list(startup + np.random.default_rng(seed).uniform(0.05, 0.95, size=kills) * (seconds - startup))
     killed = _killed_run(tmp_path / "killed", delays, method)
     assert (killed / "metrics.csv").read_bytes() == (reference / "metrics.csv").read_bytes()
     events = [json.loads(x)["event"] for x in (killed / "events.jsonl").read_text().splitlines()]
