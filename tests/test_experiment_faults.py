@@ -55,6 +55,19 @@ def _alive(pid: int) -> bool:
     return state != "Z"
 
 
+def _live_cell(out: Path, since: float) -> bool:
+    """Whether a cell under ``out`` wrote an event (its start, or its resume) after ``since``: a driver started
+    then is running it (a new cell's empty event log appears seconds before its configuration)."""
+    for ev in out.glob("*/cells/*/events.jsonl"):
+        try:
+            st = ev.stat()
+            if st.st_mtime >= since and st.st_size > 0:
+                return True
+        except OSError:
+            continue
+    return False
+
+
 def _check(tmp_path: Path, kills: int, seed: int, full: bool) -> None:
     if not Path("/proc/self/stat").exists():
         pytest.skip("needs /proc to find the workers")
@@ -62,20 +75,29 @@ def _check(tmp_path: Path, kills: int, seed: int, full: bool) -> None:
     t0 = time.perf_counter()
     proc = subprocess.Popen(_command(grid, tmp_path / "whole"), env=ENV, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
-    startup = None            # until the first cell has its config (the driver and its workers import first)
+    # the cells run from the first config (the driver and its workers import first) to the last summary
+    startup = last = None
+    n_cells = len(raw["benchmarks"]) * len(raw["seeds"]) * len(raw["methods"])
     while proc.poll() is None:
+        now = time.perf_counter() - t0
         if startup is None and list((tmp_path / "whole").glob("*/cells/*/config.json")):
-            startup = time.perf_counter() - t0
+            startup = now
+        if last is None and len(list((tmp_path / "whole").glob("*/cells/*/summary.json"))) == n_cells:
+            last = now
         time.sleep(0.05)
     assert proc.returncode == 0
-    seconds = time.perf_counter() - t0
-    startup = startup or 0.0
-    delays = startup + np.random.default_rng(seed).uniform(0.05, 0.9, size=kills) * (seconds - startup)
+    startup, last = startup or 0.0, last or time.perf_counter() - t0
+    # each kill comes a random part of that window after a cell of the killed driver is live (load varies)
+    delays = np.random.default_rng(seed).uniform(0.05, 0.9, size=kills) * (last - startup)
     seen_workers = 0
     for delay in delays:
-        proc = subprocess.Popen(_command(grid, tmp_path / "killed"), env=ENV, stdout=subprocess.DEVNULL,
-                                stderr=subprocess.DEVNULL)
+        log = open(tmp_path / "driver.log", "w+")
+        proc = subprocess.Popen(_command(grid, tmp_path / "killed"), env=ENV, stdout=log, stderr=subprocess.STDOUT)
         workers: set[int] = set()
+        started = time.time()
+        while proc.poll() is None and not _live_cell(tmp_path / "killed", started):
+            workers |= _children(proc.pid)
+            time.sleep(0.05)
         end = time.monotonic() + delay
         while time.monotonic() < end and proc.poll() is None:
             workers |= _children(proc.pid)
@@ -83,6 +105,10 @@ def _check(tmp_path: Path, kills: int, seed: int, full: bool) -> None:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+        else:                    # it ended before the kill: it must have finished the grid
+            log.seek(0)
+            assert proc.returncode == 0, log.read()
+        log.close()
         seen_workers += len(workers)
         deadline = time.monotonic() + 10
         while any(_alive(w) for w in workers) and time.monotonic() < deadline:
