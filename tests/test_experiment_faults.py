@@ -55,50 +55,37 @@ def _alive(pid: int) -> bool:
     return state != "Z"
 
 
-def _live_cell(out: Path, since: float) -> bool:
-    """Whether a cell under ``out`` wrote an event (its start, or its resume) after ``since``: a driver started
-    then is running it (a new cell's empty event log appears seconds before its configuration)."""
-    for ev in out.glob("*/cells/*/events.jsonl"):
+def _rows(out: Path) -> int:
+    """Real-episode rows written so far in all cells under ``out``."""
+    n = 0
+    for m in out.glob("*/cells/*/metrics.csv"):
         try:
-            st = ev.stat()
-            if st.st_mtime >= since and st.st_size > 0:
-                return True
+            n += max(0, m.read_bytes().count(b"\n") - 1)
         except OSError:
             continue
-    return False
+    return n
 
 
 def _check(tmp_path: Path, kills: int, seed: int, full: bool) -> None:
     if not Path("/proc/self/stat").exists():
         pytest.skip("needs /proc to find the workers")
     grid, raw = _grid(tmp_path, full)
-    t0 = time.perf_counter()
-    proc = subprocess.Popen(_command(grid, tmp_path / "whole"), env=ENV, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
-    # the cells run from the first config (the driver and its workers import first) to the last summary
-    startup = last = None
-    n_cells = len(raw["benchmarks"]) * len(raw["seeds"]) * len(raw["methods"])
-    while proc.poll() is None:
-        now = time.perf_counter() - t0
-        if startup is None and list((tmp_path / "whole").glob("*/cells/*/config.json")):
-            startup = now
-        if last is None and len(list((tmp_path / "whole").glob("*/cells/*/summary.json"))) == n_cells:
-            last = now
-        time.sleep(0.05)
-    assert proc.returncode == 0
-    startup, last = startup or 0.0, last or time.perf_counter() - t0
-    # each kill comes a random part of that window after a cell of the killed driver is live (load varies)
-    delays = np.random.default_rng(seed).uniform(0.05, 0.9, size=kills) * (last - startup)
+    subprocess.run(_command(grid, tmp_path / "whole"), env=ENV, check=True, capture_output=True, timeout=900)
+    total = _rows(tmp_path / "whole")
+    # each kill at a random point of the grid's progress (a number of real episodes written, then up to 0.3 s
+    # more: mid-episode, mid-checkpoint, ...), whatever the machine's load
+    rng = np.random.default_rng(seed)
+    targets, jitters = rng.integers(1, total, size=kills), rng.uniform(0.0, 0.3, size=kills)
     seen_workers = 0
-    for delay in delays:
+    for target, jitter in zip(targets, jitters):
         log = open(tmp_path / "driver.log", "w+")
+        target = max(int(target), _rows(tmp_path / "killed") + 1)
         proc = subprocess.Popen(_command(grid, tmp_path / "killed"), env=ENV, stdout=log, stderr=subprocess.STDOUT)
         workers: set[int] = set()
-        started = time.time()
-        while proc.poll() is None and not _live_cell(tmp_path / "killed", started):
+        while proc.poll() is None and _rows(tmp_path / "killed") < target:
             workers |= _children(proc.pid)
-            time.sleep(0.05)
-        end = time.monotonic() + delay
+            time.sleep(0.02)
+        end = time.monotonic() + jitter
         while time.monotonic() < end and proc.poll() is None:
             workers |= _children(proc.pid)
             time.sleep(0.2)
