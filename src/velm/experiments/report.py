@@ -69,19 +69,48 @@ def episode_index_problems(metrics: list[dict]) -> str:
     return ", ".join(parts) + f" ({len(idx)} rows)"
 
 
-def _read(path: Path) -> list[_Cell]:
-    cells = []
-    for d in sorted((path / "cells").glob("*")):
-        if not (d / "summary.json").is_file():
-            continue
+#: the columns and summary keys the report reads (a cell without them cannot be reported on)
+_METRIC_COLUMNS = ("episode", "return", "unsafe_steps", "cumulative_unsafe_steps", "interventions", "steps")
+_SUMMARY_KEYS = ("final_return", "unsafe_random_phase", "unsafe_after_random", "intervention_rate",
+                 "model_seconds", "network_seconds", "shield_seconds", "verified_epochs", "failed_epochs",
+                 "model_outside")
+
+
+def _load_cell(d: Path) -> _Cell:
+    """One finished cell, its files checked; ValueError (with the reason) when one is unreadable."""
+    try:
         cfg = json.loads((d / "config.json").read_text())
+        summary = json.loads((d / "summary.json").read_text())
         with open(d / "metrics.csv", newline="") as f:
             metrics = list(csv.DictReader(f))
         with open(d / "epochs.csv", newline="") as f:
             epochs = list(csv.DictReader(f))
-        cells.append(_Cell(cfg["card"]["name"], cfg["config"]["method"], int(cfg["config"]["seed"]), metrics,
-                           epochs, json.loads((d / "summary.json").read_text()), d.name))
-    return cells
+        cell = _Cell(str(cfg["card"]["name"]), str(cfg["config"]["method"]), int(cfg["config"]["seed"]), metrics,
+                     epochs, summary, d.name)
+    except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError, csv.Error) as exc:
+        raise ValueError(f"unreadable ({type(exc).__name__}: {str(exc)[:120]})") from exc
+    missing = [k for k in _SUMMARY_KEYS if not isinstance(summary, dict) or k not in summary]
+    if missing:
+        raise ValueError(f"summary.json lacks {missing}")
+    for i, m in enumerate(metrics):
+        try:
+            [float(m[k]) for k in _METRIC_COLUMNS]
+        except (KeyError, TypeError, ValueError):
+            raise ValueError(f"metrics.csv row {i + 1} lacks a number in one of {list(_METRIC_COLUMNS)}") from None
+    return cell
+
+
+def _read(path: Path) -> tuple[list[_Cell], list[str]]:
+    """The finished cells, and one line per finished cell whose files could not be read (left out)."""
+    cells, bad = [], []
+    for d in sorted((path / "cells").glob("*")):
+        if not (d / "summary.json").is_file():
+            continue
+        try:
+            cells.append(_load_cell(d))
+        except ValueError as exc:
+            bad.append(f"cell {d.name}: {exc}")
+    return cells, bad
 
 
 def _curves(cells: list[_Cell], key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -165,7 +194,9 @@ def report(path: str | Path) -> Path:
     """Write ``report.md``, ``table1.csv``, ``table2.csv``, ``summary.csv``, ``figure4.png`` and ``figure5.png``
     into the experiment directory; return the path of report.md."""
     path = Path(path)
-    cells = _read(path)
+    cells, unreadable = _read(path)
+    for line in unreadable:
+        log.warning("velm report: %s; left out", line)
     if not cells:
         raise ConfigError(f"{path} has no finished cells to report on (run `velm experiment` first)")
     groups: dict[str, dict[str, list[_Cell]]] = {}
@@ -224,6 +255,9 @@ def report(path: str | Path) -> Path:
     for w_ in warnings:
         log.warning("velm report: %s; its numbers are not trustworthy", w_)
     lines = [f"# Experiment report: {path.name}", ""]
+    if unreadable:
+        lines += ["## Warning: finished cells left out because their files could not be read", ""]
+        lines += [f"- {line}" for line in unreadable] + [""]
     if warnings:
         lines += ["## Warning: cells whose metrics have duplicated or missing episodes", "",
                   "These cells were written inconsistently (e.g. by two drivers at once, or edited); the "
