@@ -81,3 +81,21 @@ def parse_data(text: str, suffix: str, error: type[Exception], source: str) -> A
         detail = str(exc) if not isinstance(exc, RecursionError) else "nested too deeply"
         raise error(f"{source}: cannot be read: {detail}") from None
     raise error(f"{source}: unknown format {suffix!r}: use .yaml, .toml or .json")
+
+
+def parse_json_text(text: Any, error: type[Exception], what: str) -> Any:
+    """The JSON text (or UTF-8 bytes) of a ``what`` ("model file", "controller file") as plain data; not text,
+    not UTF-8, nested too deeply or not valid JSON are an ``error`` saying which."""
+    if isinstance(text, bytes):
+        try:
+            text = text.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise error(f"{what} is not UTF-8 text (byte {exc.start})") from None
+    if not isinstance(text, str):
+        raise error(f"a {what}'s text must be a string, got {type(text).__name__}")
+    if bracket_nesting(text) > MAX_BRACKET_NESTING:
+        raise error(f"{what} is nested more than {MAX_BRACKET_NESTING} levels deep")
+    try:
+        return json.loads(text)
+    except (ValueError, RecursionError) as exc:  # JSONDecodeError, or an integer with too many digits
+        raise error(f"{what} is not valid JSON: {exc}") from None

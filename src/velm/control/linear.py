@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from velm.datafile import MAX_BRACKET_NESTING, bracket_nesting
+from velm.datafile import parse_json_text
 from velm.errors import ConfigError
 
 __all__ = ["TimeVaryingLinear"]
@@ -76,15 +76,7 @@ class TimeVaryingLinear:
     @classmethod
     def from_json(cls, text: str) -> "TimeVaryingLinear":
         """A controller from the JSON text :meth:`save` writes; anything else is a ConfigError."""
-        if not isinstance(text, str):
-            raise ConfigError(f"a controller file's text must be a string, got {type(text).__name__}")
-        if bracket_nesting(text) > MAX_BRACKET_NESTING:
-            raise ConfigError(f"controller file is nested more than {MAX_BRACKET_NESTING} levels deep")
-        try:
-            d = json.loads(text)
-        except (ValueError, RecursionError) as exc:  # JSONDecodeError, or an integer with too many digits
-            raise ConfigError(f"controller file is not valid JSON: {exc}") from None
-        return cls.from_dict(d)
+        return cls.from_dict(parse_json_text(text, ConfigError, "controller file"))
 
     def save(self, path: str | Path) -> None:
         """Write the controller as JSON (doubles are written with round-trip precision)."""

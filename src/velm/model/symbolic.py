@@ -12,7 +12,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import sympy
 
-from velm.datafile import MAX_BRACKET_NESTING, bracket_nesting
+from velm.datafile import parse_json_text
 from velm.errors import ExpressionError, ModelError
 from velm.expr import check_finite, check_names, expr_to_text, numpy_ready, parse_arith, symbol
 
@@ -217,17 +217,4 @@ class SymbolicModel:
     @classmethod
     def from_json(cls, text: str | bytes) -> "SymbolicModel":
         """Read a model written by :meth:`to_json` (expressions are parsed, never evaluated)."""
-        if isinstance(text, bytes):
-            try:
-                text = text.decode("utf-8")
-            except UnicodeDecodeError as exc:
-                raise ModelError(f"model file is not UTF-8 text (byte {exc.start})") from None
-        if not isinstance(text, str):
-            raise ModelError(f"a model file's text must be a string, got {type(text).__name__}")
-        if bracket_nesting(text) > MAX_BRACKET_NESTING:
-            raise ModelError(f"model file is nested more than {MAX_BRACKET_NESTING} levels deep")
-        try:
-            d = json.loads(text)
-        except (ValueError, RecursionError) as exc:  # JSONDecodeError, or an integer with too many digits
-            raise ModelError(f"model file is not valid JSON: {exc}") from None
-        return cls.from_dict(d)
+        return cls.from_dict(parse_json_text(text, ModelError, "model file"))
