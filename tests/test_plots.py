@@ -46,3 +46,31 @@ def test_plot_epoch_names_the_epochs_it_has(tmp_path):
     (tmp_path / "trajectories").mkdir()
     with pytest.raises(ConfigError, match="epochs with both: none"):
         plot_epoch(tmp_path, card("pendulum"), 3)
+
+
+def test_velm_plot_draws_every_epoch_of_a_run_directory(tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from velm.cli import app
+    from velm.control.distill import VerifiedController
+    from velm.control.linear import TimeVaryingLinear
+
+    c = card("pendulum")
+    boxes, trajs, ivs = _fake_run(c, np.random.default_rng(1))
+    H = boxes.shape[0] - 1
+    ctl = TimeVaryingLinear(np.zeros((H, 1, 2)), np.zeros((H, 1)), c.action_low, c.action_high)
+    (tmp_path / "controllers").mkdir()
+    (tmp_path / "trajectories").mkdir()
+    (tmp_path / "config.json").write_text(json.dumps({"config": {}, "card": c.to_dict()}))
+    for e in (1, 2):
+        VerifiedController(ctl, boxes, np.zeros(H + 1), 0.0).save(tmp_path / "controllers" / f"epoch_{e}.json")
+        np.savez(tmp_path / "trajectories" / f"epoch_{e}.npz",
+                 **{f"states_{k:03d}": t for k, t in enumerate(trajs)},
+                 **{f"intervened_{k:03d}": iv for k, iv in enumerate(ivs)})
+    res = CliRunner().invoke(app, ["plot", str(tmp_path)])
+    assert res.exit_code == 0, res.output
+    assert (tmp_path / "plots" / "boxes_epoch_1.png").is_file() and (tmp_path / "plots" / "boxes_epoch_2.png").is_file()
+    res = CliRunner().invoke(app, ["plot", str(tmp_path), "--epoch", "5"])
+    assert res.exit_code != 0 and "epochs with both: [1, 2]" in " ".join(res.output.split())
