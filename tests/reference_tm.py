@@ -38,34 +38,17 @@ class TM:
         return TM(self.coef[key], self.rad[key])
 
 
-def _exponents(n, k):
-    return basis(n, k).exponents
-
-
 class ReferenceBasis:
     """The numpy Taylor-model operations (the test oracle of the kernels; see the module docstring)."""
 
     def __init__(self, n: int, k: int, allowance: bool = False):
         self.n, self.k = n, k
-        ex = _exponents(n, k)
-        self.exponents = ex
-        self.N = N = len(ex)
-        self.deg = ex.sum(axis=1)
-        index = {tuple(e): i for i, e in enumerate(ex)}
-        self.index = index
-        # kept pairs (i, j) with deg i + deg j <= k, sorted by their target monomial
-        ii, jj, tt = [], [], []
-        for i in range(N):
-            for j in range(N):
-                if self.deg[i] + self.deg[j] <= k:
-                    ii.append(i)
-                    jj.append(j)
-                    tt.append(index[tuple(ex[i] + ex[j])])
-        order = np.argsort(np.array(tt), kind="stable")
-        self.pi = np.array(ii)[order]
-        self.pj = np.array(jj)[order]
-        tt = np.array(tt)[order]
-        self.starts = np.searchsorted(tt, np.arange(N))
+        lib = basis(n, k)  # the monomial and product-pair tables are combinatorics, shared with production
+        ex = self.exponents = lib.exponents
+        self.N = N = lib.N
+        self.deg = lib.deg
+        index = self.index = lib.index
+        self.pi, self.pj, tt, self.starts = lib.pi, lib.pj, lib.tt, lib.starts
         counts = np.bincount(tt, minlength=N)
         self.small = N * len(tt) <= 4000
         if self.small:
@@ -75,7 +58,6 @@ class ReferenceBasis:
         self.P = len(tt)
         self.g_mul = gamma(int(counts.max()) + 1)
         self.g_lin = gamma(4)
-        lib = basis(n, k)
         # without ``allowance`` the bounds are the round-to-nearest values of the same terms (no final
         # 1 + 2 gamma_L and no additive floor): every production bound must be >= them
         self.upf = lib.upf if allowance else 1.0
