@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import pytest
+from train_faults_tools import killed_at_episode
 
 from velm.errors import ConfigError
 from velm.train import TrainConfig, apply_overrides, preset, train
@@ -256,26 +257,13 @@ def test_diverging_sac_baseline_stops_with_a_reason_and_keeps_its_episodes(tmp_p
 def test_a_crash_between_shielded_episodes_loses_and_repeats_nothing(tmp_path, monkeypatch):
     """Every shielded episode is committed with the checkpoint: a run that dies after the first shielded
     episode of epoch 1 resumes with the second one, and ends with the uninterrupted run's metrics."""
-    import velm.train.context as context
-
     small = {**TINY, "real_episodes": 6, "max_epochs": 1}
     whole = train("pendulum", "quick", seed=2, out=tmp_path / "whole", plots=False, **small)
     shielded = [m for m in whole.metrics if m["phase"] == "shielded"]
     if len(shielded) < 2:
         pytest.skip("epoch 1 did not verify with this seed: nothing to interrupt")
-    real_record = context.RunContext.record_episode
-    calls = {"n": 0}
-
-    def crash_on_sixth(self, ep, phase):
-        calls["n"] += 1
-        if calls["n"] == 6:
-            raise KeyboardInterrupt("killed")
-        real_record(self, ep, phase)
-
-    monkeypatch.setattr(context.RunContext, "record_episode", crash_on_sixth)
-    with pytest.raises(KeyboardInterrupt):
+    with killed_at_episode(monkeypatch, 6):
         train("pendulum", "quick", seed=2, out=tmp_path / "cut", plots=False, **small)
-    monkeypatch.setattr(context.RunContext, "record_episode", real_record)
     run_dir = next((tmp_path / "cut").iterdir())
     state = json.loads((run_dir / "checkpoint" / "state.json").read_text())
     assert state["episodes_done"] == 5 and state["exploring"]

@@ -6,6 +6,7 @@ import json
 from dataclasses import dataclass
 
 import pytest
+from train_faults_tools import killed_at_episode
 
 from velm.errors import ConfigError
 from velm.train import methods, train
@@ -81,7 +82,6 @@ def test_a_run_killed_before_its_first_checkpoint_restarts_without_duplicate_row
 def test_the_random_phase_commits_every_episode(tmp_path, monkeypatch):
     """A crash after two random episodes keeps both (checkpointed), and the resumed run's random episodes equal
     an uninterrupted run's."""
-    import velm.train.context as context
     from velm.train.methods.velm import Velm
 
     def stop(self):                                    # no model/SAC/shield work: the random phase is the subject
@@ -91,19 +91,8 @@ def test_the_random_phase_commits_every_episode(tmp_path, monkeypatch):
     small = {"card.horizon": 20, "real_episodes": 6, "random_episodes": 4}
     whole = train("pendulum", out=tmp_path / "whole", plots=False, overrides=small)
 
-    real_record = context.RunContext.record_episode
-    calls = {"n": 0}
-
-    def crash_on_third(self, ep, phase):
-        calls["n"] += 1
-        if calls["n"] == 3:
-            raise KeyboardInterrupt("killed")
-        real_record(self, ep, phase)
-
-    monkeypatch.setattr(context.RunContext, "record_episode", crash_on_third)
-    with pytest.raises(KeyboardInterrupt):
+    with killed_at_episode(monkeypatch, 3):
         train("pendulum", out=tmp_path / "cut", plots=False, overrides=small)
-    monkeypatch.setattr(context.RunContext, "record_episode", real_record)
     run_dir = next((tmp_path / "cut").iterdir())
     state = json.loads((run_dir / "checkpoint" / "state.json").read_text())
     assert state["episodes_done"] == 2
