@@ -66,41 +66,65 @@ def _rows(out: Path) -> int:
     return n
 
 
+def _under_way(out: Path) -> bool:
+    """Some cell under ``out`` has started (events.jsonl) and not finished: a kill now must be resumed."""
+    for ev in out.glob("*/cells/*/events.jsonl"):
+        try:
+            text = ev.read_text()
+        except OSError:
+            continue
+        if '"finished"' not in text:
+            return True
+    return False
+
+
+def _kill_at(grid: Path, out: Path, target: int, jitter: float, tmp_path: Path) -> tuple[set[int], bool]:
+    """Run the driver until ``target`` real-episode rows exist under ``out`` (then ``jitter`` s more) and kill
+    it with SIGKILL; return the workers seen and whether a cell was under way at the kill. Every worker must
+    be gone 10 s after."""
+    log = open(tmp_path / "driver.log", "w+")
+    proc = subprocess.Popen(_command(grid, out), env=ENV, stdout=log, stderr=subprocess.STDOUT)
+    workers: set[int] = set()
+    while proc.poll() is None and _rows(out) < target:
+        workers |= _children(proc.pid)
+        time.sleep(0.02)
+    end = time.monotonic() + jitter
+    while time.monotonic() < end and proc.poll() is None:
+        workers |= _children(proc.pid)
+        time.sleep(0.2)
+    hit = False
+    if proc.poll() is None:
+        hit = _under_way(out)
+        proc.kill()
+        proc.wait()
+    else:                    # it ended before the kill: it must have finished the grid
+        log.seek(0)
+        assert proc.returncode == 0, log.read()
+    log.close()
+    deadline = time.monotonic() + 10
+    while any(_alive(w) for w in workers) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not [w for w in workers if _alive(w)], "workers outlived their killed driver"
+    return workers, hit
+
+
 def _check(tmp_path: Path, kills: int, seed: int, full: bool) -> None:
     if not Path("/proc/self/stat").exists():
         pytest.skip("needs /proc to find the workers")
     grid, raw = _grid(tmp_path, full)
     subprocess.run(_command(grid, tmp_path / "whole"), env=ENV, check=True, capture_output=True, timeout=900)
     total = _rows(tmp_path / "whole")
-    # each kill at a random point of the grid's progress (a number of real episodes written, then up to 0.3 s
-    # more: mid-episode, mid-checkpoint, ...), whatever the machine's load
+    # the first kill right after the first real episode (its cell has episodes to go: it is under way), each
+    # further one at a random point of the grid's progress (a number of real episodes written, then up to
+    # 0.3 s more: mid-episode, mid-checkpoint, ...), whatever the machine's load
     rng = np.random.default_rng(seed)
-    targets, jitters = rng.integers(1, total, size=kills), rng.uniform(0.0, 0.3, size=kills)
-    seen_workers = 0
+    targets = [1, *rng.integers(1, total, size=kills - 1)]
+    jitters = [0.0, *rng.uniform(0.0, 0.3, size=kills - 1)]
+    killed_out = tmp_path / "killed"
+    seen_workers, hits = 0, 0
     for target, jitter in zip(targets, jitters):
-        log = open(tmp_path / "driver.log", "w+")
-        target = max(int(target), _rows(tmp_path / "killed") + 1)
-        proc = subprocess.Popen(_command(grid, tmp_path / "killed"), env=ENV, stdout=log, stderr=subprocess.STDOUT)
-        workers: set[int] = set()
-        while proc.poll() is None and _rows(tmp_path / "killed") < target:
-            workers |= _children(proc.pid)
-            time.sleep(0.02)
-        end = time.monotonic() + jitter
-        while time.monotonic() < end and proc.poll() is None:
-            workers |= _children(proc.pid)
-            time.sleep(0.2)
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        else:                    # it ended before the kill: it must have finished the grid
-            log.seek(0)
-            assert proc.returncode == 0, log.read()
-        log.close()
-        seen_workers += len(workers)
-        deadline = time.monotonic() + 10
-        while any(_alive(w) for w in workers) and time.monotonic() < deadline:
-            time.sleep(0.2)
-        assert not [w for w in workers if _alive(w)], "workers outlived their killed driver"
+        workers, hit = _kill_at(grid, killed_out, max(int(target), _rows(killed_out) + 1), float(jitter), tmp_path)
+        seen_workers, hits = seen_workers + len(workers), hits + hit
     subprocess.run(_command(grid, tmp_path / "killed"), env=ENV, check=True, capture_output=True, timeout=900)
     assert seen_workers > 0
     whole, killed = tmp_path / "whole" / raw["name"] / "cells", tmp_path / "killed" / raw["name"] / "cells"
@@ -111,7 +135,8 @@ def _check(tmp_path: Path, kills: int, seed: int, full: bool) -> None:
         assert (killed / c / "metrics.csv").read_bytes() == (whole / c / "metrics.csv").read_bytes(), c
         events = [json.loads(x)["event"] for x in (killed / c / "events.jsonl").read_text().splitlines()]
         resumes += events.count("resume")
-    assert resumes >= 1          # at least one kill hit a cell under way
+    assert hits >= 1, "no kill hit a cell under way"
+    assert resumes >= hits       # every kill that hit a cell under way was resumed
 
 
 def test_killed_driver_resumes_to_the_same_cells_and_leaves_no_workers(tmp_path):
