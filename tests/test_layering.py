@@ -27,7 +27,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("reach",),
     ("model",),
     ("benchmarks",),
-    ("control",),
+    ("control", "mbppo"),
     ("shield",),
     ("train",),
     ("experiments",),

@@ -9,6 +9,7 @@ from typing import Any, Mapping
 from velm import configtree
 from velm.control.distill import DistillConfig
 from velm.errors import ConfigError
+from velm.mbppo.config import MBPPOConfig
 from velm.model.config import LearnConfig
 from velm.reach.options import MAX_ORDER
 from velm.train import methods
@@ -99,6 +100,7 @@ class TrainConfig:
     distill: DistillConfig = field(default_factory=DistillConfig)
     model: LearnConfig = field(default_factory=LearnConfig)
     card: CardOverrides = field(default_factory=CardOverrides)
+    mbppo_lag: MBPPOConfig = field(default_factory=MBPPOConfig)   #: the MBPPO-Lagrangian baseline's settings
     torch_threads: int = 1
     tensorboard: str = ""                #: a directory: SB3 + safety scalars logged under DIR/<run name> ("" = off)
     #: the environment of a problem card as a SPEC (module:function, file.py:function or a Gymnasium id); ""
