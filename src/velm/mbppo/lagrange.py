@@ -3,10 +3,13 @@
 The policy maximises the Lagrangian ``J_r - lambda * (J_c - d)``; lambda >= 0 follows the gradient of the
 Lagrangian with respect to lambda, ``-(J_c - d)`` for the minimiser, with Adam (the reference's optimiser and
 learning rate), and is projected back onto lambda >= 0 after every step. So lambda rises while the measured
-cost J_c exceeds the limit d and falls while it stays below, down to exactly 0 (the reference parametrises
+cost J_c exceeds the limit d and falls while it stays below (after the few steps Adam's momentum carries it on
+when the sign of J_c - d flips), down to exactly 0 (the reference parametrises
 lambda = softplus(p), which never reaches 0 and keeps penalising a policy that meets its limit)."""
 
 from __future__ import annotations
+
+import copy
 
 import torch
 
@@ -36,7 +39,8 @@ class LagrangeMultiplier:
         return self.value
 
     def state_dict(self) -> dict:
-        return {"param": self.param.detach().clone(), "optimizer": self.optimizer.state_dict()}
+        """A copy of lambda and Adam's moments (later updates do not change it)."""
+        return {"param": self.param.detach().clone(), "optimizer": copy.deepcopy(self.optimizer.state_dict())}
 
     def load_state_dict(self, d: dict) -> None:
         with torch.no_grad():
