@@ -147,3 +147,14 @@ def test_sigkill_at_a_random_moment_resumes_to_the_uninterrupted_run(tmp_path):
                    capture_output=True, timeout=300)
     assert (run_dir / "metrics.csv").read_bytes() == (whole / "metrics.csv").read_bytes()
     assert "resume" in [e["event"] for e in _events(run_dir)]
+
+
+def test_a_grid_runs_the_method_and_the_report_lists_it(tmp_path):
+    from velm.experiments import report, run
+
+    grid = {"name": "mbppo", "benchmarks": ["pendulum"], "seeds": [0], "methods": ["mbppo_lag"], "preset": "quick",
+            "overrides": TINY}
+    result = run(grid, tmp_path, backend="local", workers=1)
+    assert [o.status for o in result.outcomes] == ["finished"], [o.error for o in result.failed]
+    text = report(result.path).read_text()
+    assert "| pendulum | mbppo_lag |" in text and (result.path / "figure5.png").stat().st_size > 0

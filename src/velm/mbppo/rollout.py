@@ -17,11 +17,9 @@ import torch
 
 from velm.mbppo.ensemble import DynamicsEnsemble
 from velm.mbppo.ppo import ActorCritic, PPOBatch, gae
+from velm.model.env import DIVERGED   # beyond it a predicted state left any region a model was fitted on
 
 __all__ = ["ModelTask", "model_rollouts", "RolloutStats"]
-
-#: a predicted state with a coordinate beyond this magnitude has left any region the models were fitted on
-DIVERGED = 1e6
 
 
 @dataclass
