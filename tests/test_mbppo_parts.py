@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-from velm.errors import ConfigError
+from velm.errors import ConfigError, ModelError
 from velm.mbppo.config import MBPPOConfig
-from velm.mbppo.ensemble import DynamicsEnsemble
+from velm.mbppo.ensemble import DynamicsEnsemble, holdout_mask
 from velm.mbppo.lagrange import LagrangeMultiplier
 from velm.mbppo.ppo import gae
 from velm.train import apply_overrides, preset
@@ -60,7 +60,8 @@ def test_the_ensembles_held_out_error_is_reported_and_small_on_a_linear_system()
     S, U, S2 = _linear_data(2000, rng)
     ens = DynamicsEnsemble(2, 1, MBPPOConfig(model_epochs=60))
     report = ens.fit(S, U, S2, rng)
-    assert len(report.holdout_nmse) == 5 and report.n_holdout == 400 and report.n_fit == 1600
+    assert len(report.holdout_nmse) == 5 and report.n_fit + report.n_holdout == 2000
+    assert abs(report.n_holdout - 400) <= 2
     assert report.mean_nmse < 0.01 and max(report.holdout_nmse) < 0.02
     assert max(report.holdout_rmse) < 0.01             # next-state error in the states' own units
     d = report.as_dict()
@@ -80,6 +81,20 @@ def test_the_held_out_error_exposes_a_system_the_ensemble_cannot_predict():
     S2 = S + rng.normal(size=(1000, 2))               # the change is pure noise: nothing to learn
     report = DynamicsEnsemble(2, 1, MBPPOConfig(model_epochs=20)).fit(S, U, S2, rng)
     assert report.mean_nmse > 0.8
+
+
+def test_too_few_transitions_are_a_model_error():
+    S = np.zeros((2, 2))
+    with pytest.raises(ModelError, match="too few finite real transitions"):
+        DynamicsEnsemble(2, 1, MBPPOConfig()).fit(S, np.zeros((2, 1)), S, np.random.default_rng(0))
+
+
+def test_a_transition_held_out_once_is_held_out_in_every_later_fit():
+    small, large = holdout_mask(300, 0.2), holdout_mask(3000, 0.2)
+    assert np.array_equal(large[:300], small)
+    for n in (50, 300, 3000):
+        assert abs(holdout_mask(n, 0.2).mean() - 0.2) < 0.03                  # about the fraction, in every prefix
+    assert 0 < holdout_mask(3000, 0.2)[:1500].sum() < holdout_mask(3000, 0.2).sum()   # spread over the data
 
 
 def test_gae_on_a_truncated_rollout_bootstraps_the_tail():

@@ -5,6 +5,8 @@ together). Inputs and outputs are standardised by the fit split's means and stan
 splits the real transitions into a fit and a held-out part, trains every member on the fit part (each in its
 own minibatch order, from its own initial weights) and reports the held-out error; a later :meth:`fit` continues
 from the current weights on all the data gathered so far, as the reference retrains its models as data grows.
+A transition's part depends on its position in the (append-only) data alone, so a transition held out once is
+held out in every later fit: the warm-started members never trained on what measures them.
 """
 
 from __future__ import annotations
@@ -20,10 +22,18 @@ from torch import nn
 from velm.errors import ModelError
 from velm.mbppo.config import MBPPOConfig
 
-__all__ = ["DynamicsEnsemble", "FitReport"]
+__all__ = ["DynamicsEnsemble", "FitReport", "holdout_mask"]
 
 #: minimum standard deviation of a standardised column (a constant column is only centred)
 _MIN_STD = 1e-6
+#: the fractional parts of k * (golden ratio) spread evenly over [0, 1) for any prefix of k = 0, 1, 2, ...
+_GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
+
+
+def holdout_mask(n: int, fraction: float) -> np.ndarray:
+    """Which of the first ``n`` transitions are held out: about ``fraction`` of them, spread evenly over the
+    data, and the same ones for every longer prefix."""
+    return np.modf(np.arange(n) * _GOLDEN)[0] < fraction
 
 
 @dataclass
@@ -91,17 +101,18 @@ class DynamicsEnsemble(nn.Module):
     # ------------------------------------------------------------------ learning
     def fit(self, states: np.ndarray, actions: np.ndarray, next_states: np.ndarray,
             rng: np.random.Generator) -> FitReport:
-        """Train on the transitions (a held-out split drawn with ``rng``) and report the held-out error."""
+        """Train on the transitions (minibatch orders drawn with ``rng``), except the held-out ones of
+        :func:`holdout_mask`, and report the error on those."""
         t0 = time.perf_counter()
         X = np.hstack([np.asarray(states, float), np.asarray(actions, float)])
         Y = np.asarray(next_states, float) - np.asarray(states, float)
+        S = np.asarray(states, float)
         good = np.all(np.isfinite(X), axis=1) & np.all(np.isfinite(Y), axis=1)
-        X, Y, S = X[good], Y[good], np.asarray(states, float)[good]
-        n_hold = max(1, round(self.cfg.holdout_fraction * len(X)))
-        if len(X) - n_hold < 2:
-            raise ModelError(f"too few finite real transitions to learn the dynamics ensemble from: {len(X)}")
-        perm = rng.permutation(len(X))
-        hold, fit = perm[:n_hold], perm[n_hold:]
+        held = holdout_mask(len(X), self.cfg.holdout_fraction)
+        hold, fit = np.flatnonzero(good & held), np.flatnonzero(good & ~held)
+        if len(hold) < 1 or len(fit) < 2:
+            raise ModelError("too few finite real transitions to learn the dynamics ensemble from: "
+                             f"{int(good.sum())}")
         self._set_scales(X[fit], Y[fit])
         x_fit, y_fit = self._scale_in(X[fit]), self._scale_out(Y[fit])
         n, bs = len(fit), min(self.cfg.model_batch_size, len(fit))
@@ -121,7 +132,7 @@ class DynamicsEnsemble(nn.Module):
             mean_next = S[hold] + self._unscale_out(pred.mean(dim=0)).numpy()
         rmse = np.sqrt(np.mean((mean_next - (S[hold] + Y[hold])) ** 2, axis=0))
         return FitReport([float(v) for v in nmse], [float(v) for v in rmse], float(loss.detach()), int(n),
-                         int(n_hold), time.perf_counter() - t0)
+                         len(hold), time.perf_counter() - t0)
 
     def _set_scales(self, X: np.ndarray, Y: np.ndarray) -> None:
         self.in_mean.copy_(torch.as_tensor(X.mean(axis=0)))
