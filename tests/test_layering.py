@@ -28,7 +28,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("model",),
     ("benchmarks",),
     ("control",),
-    ("shield",),
+    ("shield", "spice"),
     ("train",),
     ("experiments",),
     ("velm",),  # the bare root facade: `import velm; velm.make(...)` (velm.train is the highest it exposes)

@@ -16,6 +16,7 @@ __all__ = ["names", "describe", "get"]
 _REGISTRY: dict[str, tuple[str, str]] = {
     "velm": ("velm.train.methods.velm:Velm", "shielded, Algorithm 1"),
     "sac": ("velm.train.methods.sac:UnshieldedSAC", "unshielded baseline, real env"),
+    "spice": ("velm.train.methods.spice:Spice", "SPICE baseline: MARS model, weakest-precondition QP shield"),
 }
 
 
