@@ -245,23 +245,29 @@ class MarsModel:
         x0 = np.concatenate([s, a])
         z0 = (x0 - self.x_mean) / self.x_std
         D = np.zeros((len(self.terms), len(x0)))      # d basis / d z at z0
-        eps_std = np.zeros(n)
-        zlo = (np.concatenate([s, a_low]) - self.x_mean) / self.x_std
-        zhi = (np.concatenate([s, a_high]) - self.x_mean) / self.x_std
         for k, (kind, j, knot) in enumerate(self.terms):
             if kind == LINEAR:
                 D[k, j] = 1.0
-            elif kind in (HINGE_UP, HINGE_DOWN):
-                sign = 1.0 if kind == HINGE_UP else -1.0
-                active = sign * (z0[j] - knot) > 0
-                slope = sign if active else 0.0
-                D[k, j] = slope
-                if j >= n:          # an action hinge: its largest gap to the tangent plane over the box
-                    h0 = max(0.0, sign * (z0[j] - knot))
-                    gap = max(max(0.0, sign * (e - knot)) - h0 - slope * (e - z0[j]) for e in (zlo[j], zhi[j]))
-                    eps_std += np.abs(self.coef[k]) * max(gap, 0.0)
+            elif kind == HINGE_UP:
+                D[k, j] = 1.0 if z0[j] > knot else 0.0
+            elif kind == HINGE_DOWN:
+                D[k, j] = -1.0 if z0[j] < knot else 0.0
+        eps_std = np.zeros(n)
+        lo = (np.asarray(a_low, float) - self.x_mean[n:]) / self.x_std[n:]
+        hi = (np.asarray(a_high, float) - self.x_mean[n:]) / self.x_std[n:]
+        for j in range(n, len(x0)):     # each action's hinges: how far they bend away from the tangent plane
+            ks = [k for k, (kind, jj, _) in enumerate(self.terms) if jj == j and kind in (HINGE_UP, HINGE_DOWN)]
+            if not ks:
+                continue
+            knots = [self.terms[k][2] for k in ks]
+            pts = np.array([lo[j - n], hi[j - n], *[c for c in knots if lo[j - n] < c < hi[j - n]]])
+            Zp = np.repeat(z0[None, :], len(pts), 0)
+            Zp[:, j] = pts
+            sub = [self.terms[k] for k in ks]
+            bend = (_basis(Zp, sub) - _basis(z0, sub) - np.outer(pts - z0[j], D[ks, j])) @ self.coef[ks]
+            eps_std += np.max(np.abs(bend), axis=0)    # piecewise linear in the action: extremes at the kinks
         J = (self.y_std[:, None] * (self.coef.T @ D)) / self.x_std[None, :]
-        y0 = self.predict(s, a)
+        y0 = self.y_mean + self.y_std * (_basis(z0, self.terms) @ self.coef)
         c = y0 - J @ x0
         return LocalLinear(J[:, :n], J[:, n:], c, self.bound + self.y_std * eps_std)
 

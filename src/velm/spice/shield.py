@@ -10,6 +10,9 @@ does). Unrolled, ``s_j = A^j s + sum_{i<j} A^{j-1-i} (B u_i + c)`` with the accu
     minimise 1/2 |u_0 - a_p|^2 + w/2 |(u_1, ..., u_{H-1})|^2
     subject to P s_j(u) + |P| e_j + q <= 0 (j = 1..H), a_low <= u_i <= a_high.
 
+It is solved first with u_0 fixed to a_p: when that is feasible the proposal satisfies the precondition and is
+kept exactly (the later actions' small weight would otherwise pull u_0 off a safe proposal a little).
+
 Among the feasible polytopes the u_0 nearest a_p is played. When none is feasible (or s is in no safe
 polytope): the nearest unsafe polytope to s is found (a small QP each), and the actions that move s_H
 farthest from it along ``s - x*`` are played (an LP over the action box, whose solution is the box corner
@@ -75,29 +78,38 @@ def unrolled(lin: LocalLinear, s: np.ndarray, horizon: int):
     return M, f, e
 
 
-def wp_qp(lin: LocalLinear, poly: Polytope, s, a_prop, a_low, a_high, horizon: int, future_weight: float
-          ) -> np.ndarray | None:
-    """The QP's plan (horizon x m actions) for one safe polytope, or None when it is infeasible."""
+def wp_qp(lin: LocalLinear, poly: Polytope, s, a_prop, a_low, a_high, horizon: int, future_weight: float,
+          unroll=None) -> np.ndarray | None:
+    """The QP's plan (horizon x m actions) for one safe polytope, or None when it is infeasible
+    (``unroll``: :func:`unrolled` of ``lin`` at s, when already computed)."""
     import daqp
 
     a_low, a_high = np.asarray(a_low, float), np.asarray(a_high, float)
     m = len(a_low)
-    M, f, e = unrolled(lin, s, horizon)
-    absP = np.abs(poly.P)
-    G = np.concatenate([poly.P @ M[j] for j in range(horizon)])
-    h = np.concatenate([-poly.q - poly.P @ f[j] - absP @ e[j] for j in range(horizon)]) - _MARGIN
+    M, f, e = unrolled(lin, s, horizon) if unroll is None else unroll
+    P = poly.P
+    G = np.ascontiguousarray((P @ M).reshape(-1, M.shape[-1]))                  # rows of step 1, ..., H
+    h = (-poly.q - f @ P.T - e @ np.abs(P).T).reshape(-1) - _MARGIN
     N = horizon * m
-    H = np.diag(np.r_[np.ones(m), np.full(N - m, future_weight)])
-    target = np.clip(np.asarray(a_prop, float), a_low, a_high)
+    H = np.diag(np.concatenate([np.ones(m), np.full(N - m, future_weight)]))
     lin_cost = np.zeros(N)
-    lin_cost[:m] = -target
-    upper = np.r_[np.tile(a_high, horizon), h]
-    lower = np.r_[np.tile(a_low, horizon), np.full(len(h), -_INF)]
-    x, _, flag, _ = daqp.solve(H, lin_cost, np.ascontiguousarray(G), upper, lower,
-                               np.zeros(len(upper), dtype=np.int32))
-    if flag < 1 or not np.all(np.isfinite(x)) or np.any(G @ x > h + _MARGIN):
-        return None
-    return np.clip(x, np.tile(a_low, horizon), np.tile(a_high, horizon)).reshape(horizon, m)
+    lin_cost[:m] = -np.clip(np.asarray(a_prop, float), a_low, a_high)
+    lo, hi = np.tile(a_low, horizon), np.tile(a_high, horizon)
+    upper = np.concatenate([hi, h])
+    lower = np.concatenate([lo, np.full(len(h), -_INF)])
+    sense = np.zeros(len(upper), dtype=np.int32)
+    # first: does the proposal itself satisfy the precondition (u_0 = a_p, some u_1..u_{H-1})? then keep it
+    fixed_up, fixed_lo, fixed_sense = upper.copy(), lower.copy(), sense.copy()
+    fixed_up[:m] = fixed_lo[:m] = -lin_cost[:m]
+    fixed_sense[:m] = 5                                                    # equality
+    for up, low, sen in ((fixed_up, fixed_lo, fixed_sense), (upper, lower, sense)):
+        x, _, flag, _ = daqp.solve(H, lin_cost, G, up, low, sen)
+        if flag >= 1 and np.all(np.isfinite(x)) and not np.any(G @ x > h + _MARGIN):
+            x = np.clip(x, lo, hi)
+            if sen is fixed_sense:
+                x[:m] = -lin_cost[:m]
+            return x.reshape(horizon, m)
+    return None
 
 
 def _nearest_point(poly: Polytope, s: np.ndarray) -> np.ndarray | None:
@@ -123,7 +135,7 @@ def fallback_plan(lin: LocalLinear, unsafe: list[Polytope], s, a_prop, a_low, a_
         if d < best:
             best = d
             # inside the unsafe polytope: leave it through its nearest face
-            away = s - x if d > 1e-12 else -poly.P[int(np.argmax(poly.P @ s + poly.q))]
+            away = s - x if d > 1e-12 else poly.P[int(np.argmax(poly.P @ s + poly.q))]
     plan = np.tile(np.clip(np.asarray(a_prop, float), a_low, a_high), (horizon, 1))
     if away is None:
         return plan
@@ -150,18 +162,20 @@ class SpiceShield:
         a_prop = np.asarray(a_prop, float).reshape(len(self.a_low))
         lin = self.model.local_linear(s, np.clip(a_prop, self.a_low, self.a_high), self.a_low, self.a_high)
         best, fell_back = None, False
+        unroll = unrolled(lin, s, self.horizon)
         for poly in self.safe:
             if poly.violation(s) > 0:
                 continue
             self.stats.qps += 1
-            plan = wp_qp(lin, poly, s, a_prop, self.a_low, self.a_high, self.horizon, self.future_weight)
+            plan = wp_qp(lin, poly, s, a_prop, self.a_low, self.a_high, self.horizon, self.future_weight,
+                          unroll)
             if plan is not None and (best is None or
                                      np.linalg.norm(plan[0] - a_prop) < np.linalg.norm(best - a_prop)):
                 best = plan[0]
         if best is None:
             fell_back = True
             best = fallback_plan(lin, self.unsafe, s, a_prop, self.a_low, self.a_high, self.horizon)[0]
-        intervened = not np.allclose(best, a_prop)
+        intervened = bool(np.any(np.abs(best - a_prop) > 1e-8 + 1e-5 * np.abs(a_prop)))   # not allclose
         played = best if intervened else a_prop
         st = self.stats
         st.steps += 1
