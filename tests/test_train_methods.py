@@ -37,7 +37,7 @@ class RandomOnly(Method):
 
 
 def test_registry_names_and_errors():
-    assert methods.names() == ("velm", "sac")
+    assert methods.names()[:2] == ("velm", "sac")
     assert "velm (shielded, Algorithm 1)" in methods.describe()
     assert methods.get("sac").name == "sac" and methods.get("velm").shielded
     with pytest.raises(ConfigError, match="unknown method 'ppo'; methods: velm, sac"):

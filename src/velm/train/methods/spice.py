@@ -136,6 +136,8 @@ class Spice(Method):
             return np.asarray(a, dtype=float)
 
         while ctx.state.episodes_done < st.explore_to:
+            if ctx.agent.use_sde:   # gSDE's noise matrix is not in the checkpoint: draw it anew from the restored RNG
+                ctx.agent.policy.reset_noise(1)
             ep = run_episode(env, propose, ctx.next_episode_seed(), ctx.state.episodes_done)
             ctx.record_episode(ep, "shielded")
             feed_replay(ctx, ep.transitions)
