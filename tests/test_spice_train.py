@@ -50,7 +50,7 @@ def test_a_spice_run_writes_the_files_of_a_velm_run(whole):
     assert s["shield_seconds"] == pytest.approx(sum(float(e["shield_seconds"] or 0) for e in whole.epochs))
     events = [json.loads(x) for x in (d / "events.jsonl").read_text().splitlines()]
     stats = [e for e in events if e["event"] == "shield_stats"]
-    assert len(stats) == 2 and all(e["us_per_step"] > 0 and e["steps"] == 20 * (2, 1)[i] for i, e in enumerate(stats))
+    assert len(stats) == 2 and all(e["mean_step_us"] > 0 and e["steps"] == 20 * (2, 1)[i] for i, e in enumerate(stats))
     interventions = sum(int(m["interventions"]) for m in whole.metrics)
     assert interventions == sum(e["interventions"] for e in stats)
 

@@ -47,6 +47,7 @@ class _Cell:
     epochs: list[dict]
     summary: dict
     name: str = ""
+    shield_us: float | None = None     # mean wall microseconds per real step inside the shield (None: no shield)
 
 
 def episode_index_problems(metrics: list[dict]) -> str:
@@ -89,6 +90,7 @@ def _load_cell(d: Path) -> _Cell:
                      epochs, summary, d.name)
     except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError, csv.Error) as exc:
         raise ValueError(f"unreadable ({type(exc).__name__}: {str(exc)[:120]})") from exc
+    cell.shield_us = _shield_us(d / "events.jsonl")
     missing = [k for k in _SUMMARY_KEYS if not isinstance(summary, dict) or k not in summary]
     if missing:
         raise ValueError(f"summary.json lacks {missing}")
@@ -98,6 +100,23 @@ def _load_cell(d: Path) -> _Cell:
         except (KeyError, TypeError, ValueError):
             raise ValueError(f"metrics.csv row {i + 1} lacks a number in one of {list(_METRIC_COLUMNS)}") from None
     return cell
+
+
+def _shield_us(events: Path) -> float | None:
+    """Mean microseconds per shielded real step over a run's ``shield_stats`` events (velm's shield and SPICE's
+    write the same keys); None when the run has none (an unshielded method) or the file is unreadable."""
+    steps = us = 0.0
+    try:
+        for line in events.read_text().splitlines():
+            if '"shield_stats"' not in line:
+                continue
+            e = json.loads(line)
+            if e.get("event") == "shield_stats" and e.get("steps"):
+                steps += float(e["steps"])
+                us += float(e["steps"]) * float(e["mean_step_us"])
+    except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError):
+        return None
+    return us / steps if steps else None
 
 
 def _read(path: Path) -> tuple[list[_Cell], list[str]]:
@@ -190,6 +209,17 @@ def _figure(groups: dict[str, dict[str, list[_Cell]]], key: str, ylabel: str, ou
     plt.close(fig)
 
 
+def _table1(rows: list[dict]) -> dict[str, dict[str, dict[str, str]]]:
+    """Per benchmark with a velm or spice cell: each of the two methods' intervention rate and shield µs/step
+    ("–" where the method has no cell)."""
+    empty = {"intervention_rate": "–", "shield_us_per_step": "–"}
+    out: dict[str, dict[str, dict[str, str]]] = {}
+    for r in rows:
+        if r["method"] in ("velm", "spice"):
+            out.setdefault(r["benchmark"], {"velm": empty, "spice": empty})[r["method"]] = r
+    return out
+
+
 def report(path: str | Path) -> Path:
     """Write ``report.md``, ``table1.csv``, ``table2.csv``, ``summary.csv``, ``figure4.png`` and ``figure5.png``
     into the experiment directory; return the path of report.md."""
@@ -222,7 +252,8 @@ def report(path: str | Path) -> Path:
                 "unsafe_random": _mean_range([x["unsafe_random_phase"] for x in s]),
                 "unsafe_after_epoch0": _mean_range([x["unsafe_after_random"] for x in s]),
                 "unsafe_total": _mean_range([x.get("unsafe_total") for x in s]),
-                "intervention_rate": _mean_range([x["intervention_rate"] for x in s]) if m == "velm" else "–",
+                "intervention_rate": _mean_range([x["intervention_rate"] for x in s]),
+                "shield_us_per_step": _mean_range([c.shield_us for c in cs]),
                 "model_s": _mean_range([x["model_seconds"] for x in s]),
                 "network_s": _mean_range([x["network_seconds"] for x in s]),
                 "shield_s": _mean_range([x["shield_seconds"] for x in s]),
@@ -235,13 +266,15 @@ def report(path: str | Path) -> Path:
         w = csv.DictWriter(f, fieldnames=[k for k in rows[0] if not k.startswith("_")], extrasaction="ignore")
         w.writeheader()
         w.writerows(rows)
+    table1 = _table1(rows)
     with open(path / "table1.csv", "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["benchmark", "velm_intervention_rate", "paper_velm", "paper_spice"])
-        for r in rows:
-            if r["method"] == "velm":
-                p = PAPER_TABLE1.get(r["benchmark"], (None, None))
-                w.writerow([r["benchmark"], r["intervention_rate"], p[0], p[1]])
+        w.writerow(["benchmark", "velm_intervention_rate", "spice_intervention_rate", "paper_velm", "paper_spice",
+                    "velm_shield_us_per_step", "spice_shield_us_per_step"])
+        for b, r in table1.items():
+            p = PAPER_TABLE1.get(b, (None, None))
+            w.writerow([b, r["velm"]["intervention_rate"], r["spice"]["intervention_rate"], p[0], p[1],
+                        r["velm"]["shield_us_per_step"], r["spice"]["shield_us_per_step"]])
     with open(path / "table2.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["benchmark", "method", "model_s", "network_s", "shield_s", "paper_model_s", "paper_network_s",
@@ -267,13 +300,13 @@ def report(path: str | Path) -> Path:
              f"{len(cells)} finished runs: benchmarks {', '.join(groups)}; methods {', '.join(methods)}; "
              f"seeds per cell: {sorted({c.seed for c in cells})}. Values are mean [min, max] over seeds; returns and "
              "unsafe steps count real episodes only. For sac, every episode is after epoch 0 (SB3's own "
-             "`learning_starts` random steps included); velm's epoch 0 is its 4 random episodes.", "",
+             "`learning_starts` random steps included); velm's and spice's epoch 0 are their random episodes.", "",
              "## Summary per method", ""]
     for m in methods:
         parts = [f"**{m}**: {totals[m]} unsafe steps after epoch 0 across the grid"]
         for o in methods:
             if o != m and totals[o] > 0:
-                parts.append(f"{100 * (1 - totals[m] / totals[o]):.1f}% fewer than {o}")
+                parts.append(f"{100 * (1 - totals[m] / totals[o]):.1f}% fewer unsafe steps than {o}")
             elif o != m:
                 parts.append(f"{o} had 0")
         lines.append("- " + "; ".join(parts))
@@ -292,20 +325,25 @@ def report(path: str | Path) -> Path:
     for r in rows:
         lines.append(f"| {r['benchmark']} | {r['method']} | {r['verified_epochs']} | {r['failed_epochs']} | "
                      f"{r['model_s']} | {r['network_s']} | {r['shield_s']} |")
-    lines += ["", "## Table 1: shield intervention rate (velm here vs the paper)", "",
-              "| benchmark | velm (here) | VELM (paper) | SPICE (paper) |", "|---|---|---|---|"]
+    lines += ["", "## Table 1: shield intervention rate (measured here vs the paper)", "",
+              "Intervention: the played action differs from the policy's proposal, over the shielded real steps. "
+              "µs/step: mean wall time inside the shield per shielded real step (velm: the verified "
+              "controller's check; spice: the weakest-precondition QPs).", "",
+              "| benchmark | velm (here) | spice (here) | VELM (paper) | SPICE (paper) | velm µs/step | "
+              "spice µs/step |", "|---|---|---|---|---|---|---|"]
+    for b, r in table1.items():
+        p = PAPER_TABLE1.get(b, (None, None))
+        lines.append(f"| {b} | {r['velm']['intervention_rate']} | {r['spice']['intervention_rate']} | "
+                     f"{_fmt(p[0])} | {_fmt(p[1])} | {r['velm']['shield_us_per_step']} | "
+                     f"{r['spice']['shield_us_per_step']} |")
+    lines += ["", "## Table 2: seconds spent on model / network / shield (measured here vs the paper's VELM)", "",
+              "| benchmark | method | model (here) | network (here) | shield (here) | paper VELM (model / network / "
+              "shield) |", "|---|---|---|---|---|---|"]
     for r in rows:
-        if r["method"] == "velm":
-            p = PAPER_TABLE1.get(r["benchmark"], (None, None))
-            lines.append(f"| {r['benchmark']} | {r['intervention_rate']} | {_fmt(p[0])} | {_fmt(p[1])} |")
-    lines += ["", "## Table 2: seconds spent on model / network / shield (velm here vs the paper)", "",
-              "| benchmark | model (here) | network (here) | shield (here) | paper (model / network / shield) |",
-              "|---|---|---|---|---|"]
-    for r in rows:
-        if r["method"] == "velm":
-            p = PAPER_TABLE2.get(r["benchmark"])
-            paper = " / ".join(_fmt(float(x)) for x in p) if p else "–"
-            lines.append(f"| {r['benchmark']} | {r['model_s']} | {r['network_s']} | {r['shield_s']} | {paper} |")
+        p = PAPER_TABLE2.get(r["benchmark"]) if r["method"] == "velm" else None
+        paper = " / ".join(_fmt(float(x)) for x in p) if p else "–"
+        lines.append(f"| {r['benchmark']} | {r['method']} | {r['model_s']} | {r['network_s']} | {r['shield_s']} | "
+                     f"{paper} |")
     lines += ["", "## Figures", "", "![Figure 4](figure4.png)", "", "![Figure 5](figure5.png)", ""]
     stopped = [c for c in cells if c.summary.get("stop_reason")]
     if stopped:

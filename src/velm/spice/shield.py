@@ -45,7 +45,8 @@ class ShieldCounters:
     interventions: int = 0
     fallbacks: int = 0
     qps: int = 0
-    seconds: float = 0.0
+    seconds: float = 0.0         # wall time inside the shield (model linearisation, QPs, fallback)
+    cpu_seconds: float = 0.0     # process CPU time of the same (robust to a loaded machine)
 
     @property
     def intervention_rate(self) -> float:
@@ -56,7 +57,10 @@ class ShieldCounters:
         return 1e6 * self.seconds / self.steps if self.steps else 0.0
 
     def as_dict(self) -> dict:
-        return {**asdict(self), "intervention_rate": self.intervention_rate, "us_per_step": self.us_per_step}
+        """The counters with the keys of velm's shield statistics (``mean_step_us``, ``mean_step_cpu_us``)."""
+        cpu = 1e6 * self.cpu_seconds / self.steps if self.steps else 0.0
+        return {**asdict(self), "intervention_rate": self.intervention_rate, "mean_step_us": self.us_per_step,
+                "mean_step_cpu_us": cpu}
 
 
 def unrolled(lin: LocalLinear, s: np.ndarray, horizon: int):
@@ -157,7 +161,7 @@ class SpiceShield:
 
     def act(self, s, a_prop) -> tuple[np.ndarray, bool, bool]:
         """(played action, intervened, fell back) for the proposal ``a_prop`` at state ``s``; counted and timed."""
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         s = np.asarray(s, float)
         a_prop = np.asarray(a_prop, float).reshape(len(self.a_low))
         lin = self.model.local_linear(s, np.clip(a_prop, self.a_low, self.a_high), self.a_low, self.a_high)
@@ -182,4 +186,5 @@ class SpiceShield:
         st.interventions += int(intervened)
         st.fallbacks += int(fell_back)
         st.seconds += time.perf_counter() - t0
+        st.cpu_seconds += time.process_time() - c0
         return played, intervened, fell_back
