@@ -20,7 +20,7 @@ import scipy.optimize
 from velm.control.lqr import dlqr, linearise
 from velm.errors import ConfigError
 
-__all__ = ["fixed_point", "lqr_anchors", "blend"]
+__all__ = ["fixed_point", "lqr_anchors", "blend", "time_switched", "switch_times", "anchor_label"]
 
 log = logging.getLogger(__name__)
 
@@ -76,7 +76,7 @@ def lqr_anchors(model: Any, points: Sequence[np.ndarray], low: np.ndarray, high:
     linearisation's B that are not 0: the velocities of Euler mechanics) and 1 for the others, for rho in
     ``damping`` (rho > 1 asks for strong velocity feedback, which bounded noise on the velocities needs).
     Returns K (P, H, m, n), b (P, H, m) in the TimeVaryingLinear convention a = K_t s + b_t, and one info dict
-    per anchor.
+    per anchor (``source``: the index of the point it was found near).
     """
     n, m = model.n_state, model.n_action
     low = np.broadcast_to(np.asarray(low, float), (m,))
@@ -84,7 +84,7 @@ def lqr_anchors(model: Any, points: Sequence[np.ndarray], low: np.ndarray, high:
     u0 = np.clip(np.zeros(m), low, high) if u_guess is None else np.asarray(u_guess, float)
     Ks, bs, infos = [], [], []
     seen: list[np.ndarray] = []
-    for p in points:
+    for source, p in enumerate(points):
         fp = fixed_point(model, np.asarray(p, float), u0, low, high)
         if fp is None:
             log.debug("no fixed point of the model near %s", np.asarray(p).tolist())
@@ -110,7 +110,8 @@ def lqr_anchors(model: Any, points: Sequence[np.ndarray], low: np.ndarray, high:
                 continue
             Ks.append(np.broadcast_to(-G, (horizon, m, n)))
             bs.append(np.broadcast_to(u_eq + G @ s_eq, (horizon, m)))
-            infos.append({"point": s_eq.tolist(), "u": u_eq.tolist(), "r": float(r), "rho": float(rho)})
+            infos.append({"point": s_eq.tolist(), "u": u_eq.tolist(), "r": float(r), "rho": float(rho),
+                          "source": source})
     if not Ks:
         return np.empty((0, horizon, m, n)), np.empty((0, horizon, m)), []
     return np.stack(Ks), np.stack(bs), infos
@@ -129,6 +130,39 @@ def blend(theta_ls: np.ndarray, anchors: np.ndarray, ws: Sequence[float]) -> tup
             rows.append((1.0 - w) * theta_ls + w * theta_a)
             labels.append((a, float(w)))
     return np.stack(rows), labels
+
+
+def switch_times(horizon: int, safe_prefix: int, fractions: Sequence[float]) -> list[int]:
+    """Candidate switch times, largest first: ``round(f * safe_prefix)`` and ``round(f * horizon)`` for f in
+    ``fractions``, each in 1..min(safe_prefix, horizon - 1) (the fit's boxes 1..t_s must be safe, so a switch
+    after its first unsafe box cannot verify)."""
+    top = min(int(safe_prefix), int(horizon) - 1)
+    out = {int(round(f * base)) for f in fractions for base in (safe_prefix, horizon)}
+    return sorted((t for t in out if 1 <= t <= top), reverse=True)
+
+
+def time_switched(K_ls: np.ndarray, b_ls: np.ndarray, Ka: np.ndarray, ba: np.ndarray,
+                  times: Sequence[int]) -> tuple[np.ndarray, np.ndarray, list[tuple[int, int]]]:
+    """Controllers that follow the fit (K_ls, b_ls: (H, m, n), (H, m)) for t < t_s and anchor a from t_s on,
+    for every t_s in ``times`` and anchor a of Ka (P, H, m, n), ba (P, H, m); still time-varying linear
+    controllers, so they are verified like any other. Returns K (Q, H, m, n), b (Q, H, m) and (t_s, a) per row,
+    in the order of ``times`` (then anchors)."""
+    Ks, bs, labels = [], [], []
+    for t_s in times:
+        for a in range(len(Ka)):
+            Ks.append(np.concatenate([K_ls[:t_s], Ka[a][t_s:]]))
+            bs.append(np.concatenate([b_ls[:t_s], ba[a][t_s:]]))
+            labels.append((int(t_s), a))
+    H, m, n = K_ls.shape
+    if not Ks:
+        return np.empty((0, H, m, n)), np.empty((0, H, m)), []
+    return np.stack(Ks), np.stack(bs), labels
+
+
+def anchor_label(info: dict) -> str:
+    """A short, comma-free description of an anchor (for ``start`` and epochs.csv)."""
+    point = " ".join(f"{x:.3g}" for x in info["point"])
+    return f"LQR r={info['r']:g} rho={info['rho']:g} toward [{point}]"
 
 
 def box_proxy(model: Any, K: np.ndarray, b: np.ndarray, init_box: np.ndarray, low: np.ndarray, high: np.ndarray,

@@ -32,10 +32,10 @@ from typing import Any
 
 import numpy as np
 
-from velm.control.anchors import blend, box_proxy, lqr_anchors
+from velm.control.anchors import anchor_label, blend, box_proxy, lqr_anchors, switch_times, time_switched
 from velm.control.coords import Coordinates, closed_loop_matrix, identity_coordinates, modal_coordinates
 from velm import configtree
-from velm.control.inductive import InductiveSets, box_losses, check_inductive, inductive_sweep
+from velm.control.inductive import InductiveSets, box_losses, check_inductive, clip_excess, inductive_sweep
 from velm.control.linear import TimeVaryingLinear
 from velm.control.policy import as_batch_policy, rollout
 from velm.errors import ConfigError, VerificationFailed
@@ -63,7 +63,9 @@ class DistillConfig:
     ls_copies: int = 4             # jittered copies of each rollout state (0: plain rollout states)
     reach: ReachOptions = field(default_factory=ReachOptions)   # Taylor-model order, cutoff, queue, ...
     max_iters: int = 100           # cap on random-search iterations
-    max_seconds: float = 120.0     # cap on wall time
+    #: wall-clock safety net only (results are decided by the iteration and candidate budgets, so the same seed
+    #: gives the same controller on a busy or an idle machine); a result it cut short says so (``time_capped``)
+    max_seconds: float = 900.0
     patience: int = 1              # stop after this many iterations without improving the best verified L_S
     rtol: float = 1e-2             # an improvement is a decrease by more than rtol * L_S + atol
     atol: float = 1e-8
@@ -79,6 +81,11 @@ class DistillConfig:
     anchor_damping: tuple[float, ...] = (1.0, 10.0)   # Q weight of the actuated states (velocities)
     blend_ws: tuple[float, ...] = (0.25, 0.5, 0.75, 1.0)  # theta_w = (1 - w) theta_LS + w theta_anchor
     anchor_checks: int = 8                            # candidates checked on inductive boxes (early exit)
+    # time-switched starts (velm addition, docs/shield.md): theta_LS for t < t_s, then an LQR anchor toward the
+    # network's end state on the model; t_s from these fractions of the horizon and of theta_LS's safe prefix
+    switch_fractions: tuple[float, ...] = (1.0, 0.75, 0.5, 0.25, 0.1)
+    switch_checks: int = 6                            # switched candidates checked in other coordinates
+    switch_refine: int = 3                            # bisection steps toward a later switch time
     refine_verified_ls: bool = False                  # run the search even when theta_LS itself verifies
 
     def __post_init__(self) -> None:
@@ -87,6 +94,8 @@ class DistillConfig:
         for name in ("alpha", "nu", "rollouts", "max_seconds"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"distillation {name} must be positive, got {getattr(self, name)}")
+        if self.switch_checks < 0 or self.switch_refine < 0 or any(not 0.0 < f <= 1.0 for f in self.switch_fractions):
+            raise ConfigError("switch_checks and switch_refine must be >= 0 and switch_fractions in (0, 1]")
         if self.anchor_checks < 0 or any(not 0.0 < w <= 1.0 for w in self.blend_ws) or \
                 any(not r > 0 for r in self.anchor_r) or any(not q > 0 for q in self.anchor_damping):
             raise ConfigError("anchor_checks must be >= 0, blend_ws in (0, 1], anchor_r and anchor_damping positive")
@@ -135,11 +144,14 @@ class VerifiedController:
     flowpipe_boxes: np.ndarray | None = None
     coords: Coordinates | None = None           # the boxes are in z = T s (None: in s)
     controller_z: TimeVaryingLinear | None = None  # the verified gains acting on z (K T^-1)
-    start: dict = field(default_factory=dict)   # how the search was initialised (anchors, candidates, choice)
+    #: which start verified: "least squares", "time-switched t_s=..", "blend w=..", "anchor ..", "search from .."
+    start: str = ""
     reach: ReachOptions = field(default_factory=ReachOptions)   # the reachability options it was verified with
     #: False for a controller read from a file: nothing about it is known to hold for the model it is used with
     #: until :meth:`recheck` has checked it (the shield refuses it before that)
     checked: bool = True
+    start_stats: dict = field(default_factory=dict)   # candidates built and checked by the start
+    time_capped: bool = False     # the wall-clock safety net (max_seconds) cut the search short
 
     verified = True
 
@@ -166,7 +178,7 @@ class VerifiedController:
                 "boxes": self.boxes.tolist(), "box_loss": self.box_loss.tolist(),
                 "imitation_loss": self.imitation_loss, "history": self.history, "seconds": self.seconds,
                 "reach_calls": self.reach_calls, "iterations": self.iterations, "start": self.start,
-                "reach": asdict(self.reach)}
+                "start_stats": self.start_stats, "time_capped": self.time_capped, "reach": asdict(self.reach)}
 
     def recheck(self, model, spec, *, state_clip: tuple[np.ndarray, np.ndarray] | None = None
                 ) -> "VerifiedController":
@@ -205,18 +217,29 @@ class VerifiedController:
             d = json.loads(Path(path).read_text())
         except json.JSONDecodeError as exc:
             raise ConfigError(f"{path}: not valid JSON: {exc}") from exc
-        if not isinstance(d, dict) or d.get("format") != "velm.VerifiedController/1":
-            raise ConfigError(f"{path}: not a velm verified-controller file")
         try:
+            return cls.from_dict(d)
+        except ConfigError as exc:
+            raise ConfigError(f"{path}: {exc}") from None
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "VerifiedController":
+        """The controller of :meth:`to_dict`, unchecked (see :meth:`load`)."""
+        if not isinstance(d, dict) or d.get("format") != "velm.VerifiedController/1":
+            raise ConfigError("not a velm verified-controller file")
+        try:
+            start = d.get("start", "")
+            stats = dict(d.get("start_stats", start if isinstance(start, dict) else {}))
+            if isinstance(start, dict):   # files written before ``start`` was a string
+                start = str(start.get("start", ""))
             return cls(TimeVaryingLinear.from_dict(d["controller"]), np.array(d["boxes"], float),
                        np.array(d["box_loss"], float), float(d["imitation_loss"]), list(d["history"]),
                        float(d["seconds"]), int(d["reach_calls"]), int(d["iterations"]), None,
                        Coordinates.from_dict(d["coordinates"]), TimeVaryingLinear.from_dict(d["controller_z"]),
-                       dict(d.get("start", {})), configtree.build(ReachOptions, d.get("reach", {}), "reach"),
-                       checked=False)
+                       str(start), configtree.build(ReachOptions, d.get("reach", {}), "reach"),
+                       checked=False, start_stats=stats, time_capped=bool(d.get("time_capped", False)))
         except (KeyError, TypeError, ValueError) as exc:
-            raise ConfigError(f"{path}: a verified-controller file with a missing or malformed field: {exc!r}") \
-                from exc
+            raise ConfigError(f"a verified-controller file with a missing or malformed field: {exc!r}") from exc
 
 
 @dataclass
@@ -230,12 +253,33 @@ class SynthesisFailure:
     seconds: float = 0.0
     reach_calls: int = 0
     iterations: int = 0
-    start: dict = field(default_factory=dict)
+    start: str = ""                 # the start the search began from (none of them verified)
+    start_stats: dict = field(default_factory=dict)
+    time_capped: bool = False       # the wall-clock safety net (max_seconds) cut the search short
 
     verified = False
 
     def __bool__(self) -> bool:
         return False
+
+    def to_dict(self) -> dict:
+        return {"format": "velm.SynthesisFailure/1", "reason": self.reason,
+                "controller": None if self.controller is None else self.controller.to_dict(),
+                "safety_loss": self.safety_loss, "history": self.history, "seconds": self.seconds,
+                "reach_calls": self.reach_calls, "iterations": self.iterations, "start": self.start,
+                "start_stats": self.start_stats, "time_capped": self.time_capped}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "SynthesisFailure":
+        if not isinstance(d, dict) or d.get("format") != "velm.SynthesisFailure/1":
+            raise ConfigError("not a velm synthesis-failure record")
+        try:
+            ctrl = None if d["controller"] is None else TimeVaryingLinear.from_dict(d["controller"])
+            return cls(str(d["reason"]), ctrl, float(d["safety_loss"]), list(d["history"]), float(d["seconds"]),
+                       int(d["reach_calls"]), int(d["iterations"]), str(d.get("start", "")),
+                       dict(d.get("start_stats", {})), bool(d.get("time_capped", False)))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ConfigError(f"a synthesis-failure record with a missing or malformed field: {exc!r}") from exc
 
 
 # ---------------------------------------------------------------------------------------------- pieces
@@ -410,18 +454,36 @@ class _Problem:
                 break
         return best
 
-    def anchored_start(self, theta_ls: np.ndarray, t_start: float) -> tuple[np.ndarray, Candidate | None, dict]:
-        """Safe anchors and blends (docs/shield.md): returns the start theta, a verified candidate (or None)
-        and statistics. All blends are evaluated in ONE flowpipe call and one batched imitation rollout; then
-        the first ``anchor_checks`` candidates of two rankings taken in turn (flowpipe-safe ones by imitation
-        loss; all by the ``box_proxy`` score) are checked on their inductive boxes, skipping those whose
-        imitation loss cannot beat a verified one already found; the verified one with the lowest imitation
-        loss is the start (theta_LS is checked alone first, when its flowpipe is safe)."""
+    def safe_prefix(self, sets: InductiveSets, coords: Coordinates) -> int:
+        """How many boxes after B_0 of a (possibly stopped) single sweep are safe: boxes 1..v have loss 0."""
+        boxes = sets.boxes[0]
+        finite = np.all(np.isfinite(boxes), axis=(-2, -1))
+        f = int(np.argmin(finite)) if not finite.all() else len(finite)
+        sb = coords.to_s(boxes[:f])
+        loss = box_losses(self.spec, sb)
+        if not coords.identity and self.state_clip is not None:
+            loss = loss + clip_excess(sb, self.state_clip)
+        bad = np.flatnonzero(loss[1:] > 0.0)
+        return int(bad[0]) if bad.size else f - 1
+
+    def anchored_start(self, theta_ls: np.ndarray, clock: "_Clock") -> tuple[np.ndarray, Candidate | None, dict]:
+        """The start of the search (docs/shield.md): returns the start theta, a verified candidate (or None)
+        and statistics (``stats["start"]`` names the start). In this order, the first that verifies wins:
+
+        1. theta_LS alone (a well-trained pi_NN: the anchors cost nothing);
+        2. time-switched controllers (:meth:`switched_start`): theta_LS for t < t_s, then an LQR anchor toward
+           the network's end state on the model; the largest t_s that verifies wins (the most network-like);
+        3. blends (1 - w) theta_LS + w theta_anchor (w = 1: the anchor itself), all evaluated in ONE flowpipe
+           call and one batched imitation rollout; the first ``anchor_checks`` candidates of two rankings taken
+           in turn (flowpipe-safe ones by imitation loss; all by the ``box_proxy`` score) are checked on their
+           inductive boxes, and the verified one with the lowest imitation loss is the start.
+
+        Every budget is a count of candidates, so the start does not depend on the machine's load."""
         cfg = self.cfg
         n, m, H = self.model.n_state, len(self.low), self.H
-        stats = {"anchors": 0, "candidates": 1, "checked": 0, "start": "least squares"}
-        # theta_LS first, alone: when it verifies (a well-trained pi_NN) the anchors cost nothing
+        stats: dict = {"anchors": 0, "candidates": 1, "checked": 0, "switched": 0, "start": "least squares"}
         K, b = _unpack(theta_ls[None], H, m, n)
+        ident = identity_coordinates(n)
         res = self.flowpipe(K, b)
         if float(np.asarray(res.loss, float)[0]) == 0.0:
             sets, coords = self.sweep_own(K, b)
@@ -431,13 +493,27 @@ class _Problem:
                 LS = self.imitation(K, b)
                 return theta_ls, Candidate.of(K, b, 0, float(LS[0]), sets, coords, np.asarray(res.boxes)[0],
                                               0.0), stats
+            prefix = self.safe_prefix(sets, coords)
+            if not coords.identity:
+                prefix = max(prefix, self.safe_prefix(self._sweep(K, b, ident, stop_at_violation=True), ident))
+        else:
+            prefix = self.safe_prefix(self._sweep(K, b, ident, stop_at_violation=True), ident)
+        stats["ls_safe_prefix"] = prefix
         points = [self.init_box.mean(axis=1)]
-        if np.all(np.isfinite(self.pi_final)) and bool(np.all(self.spec.holds(self.pi_final[None]))):
+        toward_network = np.all(np.isfinite(self.pi_final)) and bool(np.all(self.spec.holds(self.pi_final[None])))
+        if toward_network:
             points.append(self.pi_final)
         Ka, ba, infos = lqr_anchors(self.model, points, self.low, self.high, H, cfg.anchor_r, cfg.anchor_damping)
         stats["anchors"] = len(infos)
         if not infos:
             return theta_ls, None, stats
+        if cfg.switch_fractions and prefix >= 1:
+            targets = [a for a, info in enumerate(infos) if toward_network and info["source"] == 1] \
+                or list(range(len(infos)))
+            found = self.switched_start(K[0], b[0], Ka[targets], ba[targets], [infos[a] for a in targets],
+                                        prefix, stats, clock)
+            if found is not None:
+                return found
         cands, labels = blend(theta_ls, np.stack([_pack(k, bb) for k, bb in zip(Ka, ba)]), cfg.blend_ws)
         stats["candidates"] = len(cands)
         K, b = _unpack(cands, H, m, n)
@@ -455,14 +531,12 @@ class _Problem:
         best_loss, best_i = np.inf, int(order[0])
         A_ls = closed_loop_matrix(self.model, K[0], b[0], self.init_box.mean(axis=1), self.low, self.high)
         refs = (modal_coordinates(A_ls),)
-        budget = cfg.anchor_checks + stats["checked"]
         to_check = [i for i in order if not (i == 0 and stats["checked"])][:cfg.anchor_checks]
         # the sweeps in the original coordinates of all candidates to check: ONE batched sweep
-        pre = self._sweep(K[to_check], b[to_check], identity_coordinates(n), stop_at_violation=True) \
-            if to_check else None
+        pre = self._sweep(K[to_check], b[to_check], ident, stop_at_violation=True) if to_check else None
         found: tuple | None = None     # (imitation loss, index, sets, coords) of the best verified candidate
         for k, i in enumerate(to_check):
-            if stats["checked"] >= budget or time.perf_counter() - t_start > cfg.max_seconds:
+            if clock.over():
                 break
             if found is not None and LS[i] >= found[0]:
                 continue               # cannot beat the verified one already found
@@ -470,25 +544,116 @@ class _Problem:
             stats["checked"] += 1
             loss = float(sets.loss[0])
             log.debug("anchor check %d: candidate %s, flowpipe loss %.3g, proxy %.3g, box loss %.3g, %.1f s",
-                      stats["checked"], labels[i], FL[i], proxy[i], loss, time.perf_counter() - t_start)
+                      stats["checked"], labels[i], FL[i], proxy[i], loss, clock.elapsed())
             if loss < best_loss:
                 best_loss, best_i = loss, int(i)
             if loss == 0.0:
                 found = (float(LS[i]), int(i), sets, coords)
         if found is not None:
             _, i, sets, coords = found
-            a, w = labels[i]
-            stats["start"] = "least squares" if a < 0 else f"blend w={w:g} with LQR {infos[a]}"
+            stats["start"] = _blend_label(labels[i], infos)
             self.coords = coords
             verified = Candidate.of(K, b, i, float(LS[i]), sets, coords, np.asarray(res.boxes)[i], float(FL[i]))
             log.info("anchored start: %s (imitation %.4g, %d of %d candidates checked)", stats["start"],
                      LS[i], stats["checked"], len(cands))
             return cands[i].copy(), verified, stats
-        a, w = labels[best_i]
-        stats["start"] = "least squares" if a < 0 else f"unverified blend w={w:g} with LQR {infos[a]}"
+        stats["start"] = _blend_label(labels[best_i], infos)
         log.info("anchored start: none verified (%d checked); starting from %s, safety loss %.4g",
                  stats["checked"], stats["start"], best_loss)
         return cands[best_i].copy(), None, stats
+
+    def switched_start(self, K_ls: np.ndarray, b_ls: np.ndarray, Ka: np.ndarray, ba: np.ndarray,
+                       infos: list[dict], prefix: int, stats: dict, clock: "_Clock"):
+        """Time-switched candidates: theta_LS for t < t_s, anchor a from t_s on, for the switch times of
+        :func:`switch_times` (at most theta_LS's safe prefix) and every anchor. All of them are swept in the
+        original coordinates in ONE batched call; then, largest t_s first, the first ``switch_checks`` that
+        failed there are swept in their own coordinates (:meth:`sweep_own`, the anchor's modal coordinates
+        among them). The verified candidate with the largest t_s (lowest imitation loss among equals) is moved
+        to a later switch time by bisection toward the next larger t_s that failed (``switch_refine`` steps, in
+        the coordinates it verified in). Returns (theta, candidate, stats) or None."""
+        cfg = self.cfg
+        n, m, H = self.model.n_state, len(self.low), self.H
+        ident = identity_coordinates(n)
+        times = switch_times(H, prefix, cfg.switch_fractions)
+        Kc, bc, labels = time_switched(K_ls, b_ls, Ka, ba, times)
+        stats["switched"] = len(labels)
+        if not labels:
+            return None
+        LS = self.imitation(Kc, bc)
+        pre = self._sweep(Kc, bc, ident, stop_at_violation=True)
+        centre = self.init_box.mean(axis=1)
+        anchor_modal = [modal_coordinates(closed_loop_matrix(self.model, Ka[a], ba[a], centre, self.low, self.high))
+                        for a in range(len(Ka))]
+        found: tuple | None = None         # (t_s, imitation, anchor, sets, coords)
+        checks = 0
+        for i in sorted(range(len(labels)), key=lambda j: (-labels[j][0], LS[j])):
+            t_s, a = labels[i]
+            if found is not None and t_s < found[0]:
+                break                      # a verified candidate with a later switch exists
+            if found is not None and LS[i] >= found[1]:
+                continue
+            if float(pre.loss[i]) == 0.0:
+                sets, coords = _take(pre, i), ident
+            elif cfg.coordinates != "identity" and checks < cfg.switch_checks and not clock.over():
+                sets, coords = self.sweep_own(Kc[i:i + 1], bc[i:i + 1], (anchor_modal[a],),
+                                              identity_sets=_take(pre, i))
+                checks += 1
+            else:
+                continue
+            log.debug("switched candidate t_s=%d anchor %d: box loss %.3g", t_s, a, float(sets.loss[0]))
+            if float(sets.loss[0]) == 0.0:
+                found = (t_s, float(LS[i]), a, sets, coords)
+        stats["switch_checks"] = checks
+        if found is None:
+            log.info("time-switched start: none of %d verified (t_s in %s)", len(labels), times)
+            return None
+        t_s, imitation, a, sets, coords = found
+        # search moves that change the start: a later switch (bisection toward the next larger t_s that failed)
+        failed_above = [t for t in times if t > t_s] + [min(prefix, H - 1) + 1]
+        lo, hi = t_s, min(failed_above)
+        for _ in range(cfg.switch_refine):
+            mid = (lo + hi) // 2
+            if mid <= lo or clock.over():
+                break
+            Km, bm, _ = time_switched(K_ls, b_ls, Ka[a:a + 1], ba[a:a + 1], [mid])
+            trial = self._sweep(Km, bm, coords, stop_at_violation=True)
+            stats["switch_checks"] = stats.get("switch_checks", 0) + 1
+            if float(trial.loss[0]) == 0.0:
+                lo, sets = mid, trial
+                imitation = float(self.imitation(Km, bm)[0])
+            else:
+                hi = mid
+        t_s = lo
+        Kf, bf, _ = time_switched(K_ls, b_ls, Ka[a:a + 1], ba[a:a + 1], [t_s])
+        stats["switch_time"] = t_s
+        stats["start"] = f"time-switched t_s={t_s} to {anchor_label(infos[a])}"
+        self.coords = coords
+        log.info("time-switched start: %s (imitation %.4g)", stats["start"], imitation)
+        return _pack(Kf[0], bf[0]), Candidate.of(Kf, bf, 0, imitation, sets, coords, None, None), stats
+
+
+def _blend_label(label: tuple[int, float], infos: list[dict]) -> str:
+    a, w = label
+    if a < 0:
+        return "least squares"
+    return f"anchor {anchor_label(infos[a])}" if w == 1.0 else f"blend w={w:g} with {anchor_label(infos[a])}"
+
+
+class _Clock:
+    """The wall-clock safety net: the budgets that decide a result are counts (iterations, candidates); this
+    only stops a distillation that runs past ``limit`` seconds, and remembers that it did (``tripped``)."""
+
+    def __init__(self, limit: float):
+        self.t0, self.limit, self.tripped = time.perf_counter(), float(limit), False
+
+    def elapsed(self) -> float:
+        return time.perf_counter() - self.t0
+
+    def over(self) -> bool:
+        if not self.tripped and self.elapsed() > self.limit:
+            self.tripped = True
+            log.warning("distillation: the wall-clock safety net (max_seconds=%g) stopped the search", self.limit)
+        return self.tripped
 
 
 def _take(sets: InductiveSets, k: int) -> InductiveSets:
@@ -528,7 +693,7 @@ def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any,
     """Distil ``policy`` (batch of states -> actions; a torch module or SB3 model is adapted) into a
     time-varying linear controller verified safe on ``model`` (Algorithm 3)."""
     cfg = config or DistillConfig()
-    t_start = time.perf_counter()
+    clock = _Clock(cfg.max_seconds)
     n, m = model.n_state, model.n_action
     H = int(horizon)
     if H < 1:
@@ -544,9 +709,9 @@ def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any,
     theta = _pack(K0, b0)
     best: Candidate | None = None     # best verified candidate (lowest L_S)
     stale = 0                          # iterations since the best verified L_S last improved
-    start_stats: dict = {}
+    start_stats: dict = {"start": "least squares"}
     if cfg.anchors:
-        theta, best, start_stats = prob.anchored_start(theta, t_start)
+        theta, best, start_stats = prob.anchored_start(theta, clock)
         if best is not None:
             stale = -1                 # the search still takes at least one step from a verified start
     lam = cfg.lambda0
@@ -559,14 +724,17 @@ def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any,
     iterations = 0
     stop_reason = ""
     search_iters = cfg.max_iters + 1
-    if best is not None and start_stats.get("start") == "least squares" and not cfg.refine_verified_ls:
+    start_label = str(start_stats["start"])
+    if best is not None and (start_label == "least squares" or start_label.startswith("time-switched")) \
+            and not cfg.refine_verified_ls:
         # theta_LS verified: L_D = 0 and theta_LS minimises the imitation error already; a random-search step
-        # from it made L_S worse in every benchmark and training epoch measured (docs/shield.md)
+        # from it made L_S worse in every benchmark and training epoch measured (docs/shield.md). A verified
+        # time-switched start is theta_LS up to t_s and was already moved to the latest switch that verifies.
         search_iters = 0
-        stop_reason = "least-squares start verified"
+        stop_reason = f"{start_label.split(' t_s')[0]} start verified"
         last_safety = 0.0
         history.append({"iter": 0, "imitation": best.imitation, "safety": 0.0, "lambda": lam, "mode": mode,
-                        "seconds": time.perf_counter() - t_start})
+                        "seconds": clock.elapsed()})
 
     for it in range(search_iters):
         iterations = it
@@ -599,13 +767,15 @@ def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any,
         finite_LD = np.where(np.isfinite(LD), LD, cfg.diverged_loss)
         last_safety = float(LD[0])
         history.append({"iter": it, "imitation": float(LS[0]), "safety": last_safety, "lambda": lam,
-                        "mode": mode, "seconds": time.perf_counter() - t_start})
+                        "mode": mode, "seconds": clock.elapsed()})
         log.debug("iteration %d: L_S=%.4g L_D=%.4g lambda=%.3g", it, LS[0], LD[0], lam)
 
         improved = False
         if LD[0] == 0.0 and centre_sets is not None and centre_sets.loss[0] == 0.0:
             if best is None or LS[0] < best.imitation:
                 improved = best is None or best.imitation - LS[0] > cfg.rtol * best.imitation + cfg.atol
+                if improved and it > 0:
+                    start_label = f"search from {start_stats['start']}"
                 best = Candidate.of(K, b, 0, float(LS[0]), centre_sets, prob.coords, flow_boxes,
                                     0.0 if flow_boxes is not None else None)
         if best is not None:
@@ -616,8 +786,8 @@ def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any,
         if it == cfg.max_iters:
             stop_reason = "iteration cap"
             break
-        if time.perf_counter() - t_start > cfg.max_seconds:
-            stop_reason = "time cap"
+        if clock.over():
+            stop_reason = f"time cap: the wall-clock safety net max_seconds={cfg.max_seconds:g} stopped the search"
             break
 
         # random-search step on L = L_S + lambda * L_D
@@ -630,14 +800,14 @@ def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any,
             theta = theta - cfg.alpha * grad
         lam = lam + cfg.lambda_lr * float(finite_LD[0])
 
-    seconds = time.perf_counter() - t_start
+    seconds = clock.elapsed()
     if best is None:
         reason = (f"no controller verified within {iterations} iteration(s) and {seconds:.1f} s ({stop_reason}); "
                   f"last safety loss {last_safety:.4g}. Try a larger max_iters/max_seconds, a smaller initial box, "
                   f"or a model with a smaller eps.")
         K, b = _unpack(theta, H, m, n)
         return SynthesisFailure(reason, TimeVaryingLinear(K, b, low, high), last_safety, history, seconds,
-                                prob.reach_calls, iterations, start_stats)
+                                prob.reach_calls, iterations, start_label, start_stats, clock.tripped)
 
     ctrl = TimeVaryingLinear(best.K, best.b, low, high)
     coords = best.coords
@@ -646,16 +816,17 @@ def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any,
     ok, bad = check_inductive(model, ctrl_z, boxes, prob.reach_kw, coords)
     prob.reach_calls += 1
     bl = box_losses(spec, coords.to_s(boxes))
-    seconds = time.perf_counter() - t_start
+    seconds = clock.elapsed()
     if not ok or np.any(bl[1:] > 0):
         reason = (f"the final boxes failed the independent re-check (non-inductive steps {bad.tolist()[:10]}, "
                   f"max box loss {float(np.max(bl[1:])):.3g}); this indicates an inconsistent reachability result")
         return SynthesisFailure(reason, ctrl, float(np.max(bl[1:])), history, seconds, prob.reach_calls, iterations,
-                                start_stats)
+                                start_label, start_stats, clock.tripped)
     log.info("verified after %d iteration(s), %.2f s, %d reach calls, L_S=%.4g", iterations, seconds,
              prob.reach_calls, best.imitation)
     return VerifiedController(ctrl, boxes, bl, best.imitation, history, seconds, prob.reach_calls, iterations,
-                              best.flow, coords, ctrl_z, start_stats, cfg.reach)
+                              best.flow, coords, ctrl_z, start_label, cfg.reach, start_stats=start_stats,
+                              time_capped=clock.tripped)
 
 
 def approximate_card(card, model, policy: Any, *, config: DistillConfig | None = None,
