@@ -219,7 +219,7 @@ def test_sb3_policy_adapter():
 
 def test_verified_least_squares_start_is_returned_without_search(pendulum_verified):
     card, model, v = pendulum_verified
-    assert v.start["start"] == "least squares" and v.iterations == 0 and len(v.history) == 1
+    assert v.start == "least squares" and v.iterations == 0 and len(v.history) == 1
     refined = approximate_card(card, model, heuristic_policy(card, model), refine_verified_ls=True)
     assert refined.verified and refined.iterations >= 1
     # the search keeps the best verified L_S, so it can only match or improve on the start

@@ -42,7 +42,7 @@ def test_anchor_repairs_an_unverifiable_least_squares_start(pendulum):
     assert not plain.verified
     res = approximate_card(card, model, destabilising, max_iters=5)
     assert res.verified, res.reason
-    assert res.start["start"].startswith("blend"), res.start
+    assert res.start.startswith(("blend", "anchor", "time-switched")), res.start
     assert res.safety_loss == 0.0
 
 

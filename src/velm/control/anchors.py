@@ -134,11 +134,11 @@ def blend(theta_ls: np.ndarray, anchors: np.ndarray, ws: Sequence[float]) -> tup
 
 def switch_times(horizon: int, safe_prefix: int, fractions: Sequence[float]) -> list[int]:
     """Candidate switch times, largest first: ``round(f * safe_prefix)`` and ``round(f * horizon)`` for f in
-    ``fractions``, each in 1..min(safe_prefix, horizon - 1) (the fit's boxes 1..t_s must be safe, so a switch
-    after its first unsafe box cannot verify)."""
+    ``fractions``, clamped to min(safe_prefix, horizon - 1) (the fit's boxes 1..t_s must be safe, so a switch
+    after its first unsafe box cannot verify); none below 1."""
     top = min(int(safe_prefix), int(horizon) - 1)
-    out = {int(round(f * base)) for f in fractions for base in (safe_prefix, horizon)}
-    return sorted((t for t in out if 1 <= t <= top), reverse=True)
+    out = {min(int(round(f * base)), top) for f in fractions for base in (safe_prefix, horizon)}
+    return sorted((t for t in out if t >= 1), reverse=True)
 
 
 def time_switched(K_ls: np.ndarray, b_ls: np.ndarray, Ka: np.ndarray, ba: np.ndarray,

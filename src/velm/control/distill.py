@@ -428,12 +428,13 @@ class _Problem:
         return res
 
 
-    def sweep_own(self, K: np.ndarray, b: np.ndarray, refs: tuple = (), identity_sets=None):
+    def sweep_own(self, K: np.ndarray, b: np.ndarray, refs: tuple = (), identity_sets=None, own: bool = True):
         """Inductive boxes of ONE candidate (K (1,H,m,n)) in its best coordinates -> (sets, coords): the
         original ones, the modal coordinates of its own closed loop, then those in ``refs`` (other
         controllers' modal coordinates: a near-repeated real eigenvalue makes the own basis ill conditioned),
         stopping at the first that verifies. A failing sweep stops at its first unsafe box (its loss is the
-        loss of that box). ``identity_sets``: the candidate's sweep in the original coordinates, if done."""
+        loss of that box). ``identity_sets``: the candidate's sweep in the original coordinates, if done.
+        ``own=False`` tries ``refs`` only (every new set of coordinates costs a compilation of the z-model)."""
         n = self.model.n_state
         ident = identity_coordinates(n)
         if identity_sets is None:
@@ -441,9 +442,12 @@ class _Problem:
         best = (identity_sets, ident)
         if best[0].loss[0] == 0.0 or self.cfg.coordinates == "identity":
             return best
-        A = closed_loop_matrix(self.model, K[0], b[0], self.init_box.mean(axis=1), self.low, self.high)
         tried: list[np.ndarray] = []
-        for coords in (modal_coordinates(A), modal_coordinates(A, merge_gap=0.05), *refs):
+        mine: tuple = ()
+        if own:
+            A = closed_loop_matrix(self.model, K[0], b[0], self.init_box.mean(axis=1), self.low, self.high)
+            mine = (modal_coordinates(A), modal_coordinates(A, merge_gap=0.05))
+        for coords in (*mine, *refs):
             if coords.identity or any(np.array_equal(coords.T, T) for T in tried):
                 continue
             tried.append(coords.T)
@@ -567,8 +571,7 @@ class _Problem:
         """Time-switched candidates: theta_LS for t < t_s, anchor a from t_s on, for the switch times of
         :func:`switch_times` (at most theta_LS's safe prefix) and every anchor. All of them are swept in the
         original coordinates in ONE batched call; then, largest t_s first, the first ``switch_checks`` that
-        failed there are swept in their own coordinates (:meth:`sweep_own`, the anchor's modal coordinates
-        among them). The verified candidate with the largest t_s (lowest imitation loss among equals) is moved
+        failed there are swept in the modal coordinates of their anchor's closed loop. The verified candidate with the largest t_s (lowest imitation loss among equals) is moved
         to a later switch time by bisection toward the next larger t_s that failed (``switch_refine`` steps, in
         the coordinates it verified in). Returns (theta, candidate, stats) or None."""
         cfg = self.cfg
@@ -582,8 +585,7 @@ class _Problem:
         LS = self.imitation(Kc, bc)
         pre = self._sweep(Kc, bc, ident, stop_at_violation=True)
         centre = self.init_box.mean(axis=1)
-        anchor_modal = [modal_coordinates(closed_loop_matrix(self.model, Ka[a], ba[a], centre, self.low, self.high))
-                        for a in range(len(Ka))]
+        anchor_modal: dict[int, Coordinates] = {}    # one set of coordinates (one z-model compilation) per anchor
         found: tuple | None = None         # (t_s, imitation, anchor, sets, coords)
         checks = 0
         for i in sorted(range(len(labels)), key=lambda j: (-labels[j][0], LS[j])):
@@ -595,8 +597,11 @@ class _Problem:
             if float(pre.loss[i]) == 0.0:
                 sets, coords = _take(pre, i), ident
             elif cfg.coordinates != "identity" and checks < cfg.switch_checks and not clock.over():
+                if a not in anchor_modal:
+                    anchor_modal[a] = modal_coordinates(closed_loop_matrix(self.model, Ka[a], ba[a], centre,
+                                                                           self.low, self.high))
                 sets, coords = self.sweep_own(Kc[i:i + 1], bc[i:i + 1], (anchor_modal[a],),
-                                              identity_sets=_take(pre, i))
+                                              identity_sets=_take(pre, i), own=False)
                 checks += 1
             else:
                 continue

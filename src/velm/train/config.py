@@ -170,7 +170,7 @@ def preset(benchmark: str, name: str = "quick", *, method: str = "velm", seed: i
         sac = SACConfig(net_arch=(64, 64), batch_size=128, buffer_size=100_000, steps_per_epoch=20_000,
                         eval_every=4_000, eval_episodes=4, patience=2, learning_starts=400,
                         learning_rate=_PAPER_LR.get(card, 3e-4) if card != "lalo" else 3e-4)
-        distill = DistillConfig.for_benchmark(card, max_iters=10, max_seconds=60.0, rollouts=50)
+        distill = DistillConfig.for_benchmark(card, max_iters=10, rollouts=50)
         return TrainConfig(benchmark=benchmark, method=method, preset=name, seed=seed, random_episodes=4,
                            real_episodes=14, episodes_per_epoch=5, verify_retries=1, max_epochs=6, sac=sac,
                            distill=distill)
