@@ -10,7 +10,7 @@ import velm.control.distill as distill_mod
 import velm.control.inductive as inductive_mod
 from velm.control import approximate_card
 from velm.control.anchors import switch_times, time_switched
-from velm.control.distill import SynthesisFailure, VerifiedController
+from velm.control.distill import DistillConfig, SynthesisFailure, VerifiedController
 
 
 def drifting(S):
@@ -139,3 +139,13 @@ def test_the_wall_clock_safety_net_is_reported(pendulum, monkeypatch):
     assert isinstance(res, SynthesisFailure) and res.time_capped
     assert "safety net" in res.reason and res.iterations == 0
     assert SynthesisFailure.from_dict(res.to_dict()).time_capped
+
+
+def test_bisection_moves_the_switch_later(pendulum, switched):
+    """The refinement moves are real moves: without them the switch is at a grid time, never later."""
+    card, model = pendulum
+    grid = approximate_card(card, model, drifting, switch_refine=0)
+    assert grid.verified and grid.start.startswith("time-switched")
+    t_grid = grid.start_stats["switch_time"]
+    assert t_grid in switch_times(card.horizon, grid.start_stats["ls_safe_prefix"], DistillConfig().switch_fractions)
+    assert switched.start_stats["switch_time"] >= t_grid

@@ -562,6 +562,7 @@ class _Problem:
                      LS[i], stats["checked"], len(cands))
             return cands[i].copy(), verified, stats
         stats["start"] = _blend_label(labels[best_i], infos)
+        stats["start_box_loss"] = float(best_loss)
         log.info("anchored start: none verified (%d checked); starting from %s, safety loss %.4g",
                  stats["checked"], stats["start"], best_loss)
         return cands[best_i].copy(), None, stats
@@ -598,8 +599,9 @@ class _Problem:
                 sets, coords = _take(pre, i), ident
             elif cfg.coordinates != "identity" and checks < cfg.switch_checks and not clock.over():
                 if a not in anchor_modal:
+                    # near-repeated real eigenvalues merged (cartpole's LQR anchors need it, see sweep_own)
                     anchor_modal[a] = modal_coordinates(closed_loop_matrix(self.model, Ka[a], ba[a], centre,
-                                                                           self.low, self.high))
+                                                                           self.low, self.high), merge_gap=0.05)
                 sets, coords = self.sweep_own(Kc[i:i + 1], bc[i:i + 1], (anchor_modal[a],),
                                               identity_sets=_take(pre, i), own=False)
                 checks += 1
@@ -723,6 +725,10 @@ def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any,
     mode = "inductive" if cfg.search_sets == "inductive" else "flowpipe"
     if best is not None and best.flow_loss is not None and best.flow_loss > 0.0 and cfg.search_sets == "auto":
         mode = "inductive"             # verified on its boxes but not on the flowpipe: search on the boxes
+    if best is None and start_stats.get("start_box_loss", 0.0) > 0.0 and cfg.search_sets == "auto":
+        # the start already failed on its boxes: searching on the flowpipe loss (often 0 for it) would not move
+        # it, so the search descends the inductive loss from the first iteration
+        mode = "inductive"
     history: list[dict] = []
     last_safety = np.inf
     N, top_b = cfg.directions, cfg.top_b
