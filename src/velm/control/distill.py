@@ -470,6 +470,17 @@ class _Problem:
         bad = np.flatnonzero(loss[1:] > 0.0)
         return int(bad[0]) if bad.size else f - 1
 
+    def anchor_coordinates(self, K: np.ndarray, b: np.ndarray) -> Coordinates:
+        """The modal coordinates of an anchor's closed loop (K (H, m, n), b (H, m)), near-repeated real
+        eigenvalues merged (cartpole's LQR anchors need it, see :meth:`sweep_own`). One instance per anchor, so
+        its z-model is transformed and compiled once for all switched candidates of the anchor."""
+        cache = self.__dict__.setdefault("_anchor_coords", {})
+        key = (K.tobytes(), b.tobytes())
+        if key not in cache:
+            A = closed_loop_matrix(self.model, K, b, self.init_box.mean(axis=1), self.low, self.high)
+            cache[key] = modal_coordinates(A, merge_gap=0.05)
+        return cache[key]
+
     def anchored_start(self, theta_ls: np.ndarray, clock: "_Clock") -> tuple[np.ndarray, Candidate | None, dict]:
         """The start of the search (docs/shield.md): returns the start theta, a verified candidate (or None)
         and statistics (``stats["start"]`` names the start). In this order, the first that verifies wins:
@@ -544,6 +555,7 @@ class _Problem:
                 break
             if found is not None and LS[i] >= found[0]:
                 continue               # cannot beat the verified one already found
+            # a blend in its own coordinates (car_racing's w = 0.25 blend verifies only there), then theta_LS's
             sets, coords = self.sweep_own(K[i:i + 1], b[i:i + 1], refs, identity_sets=_take(pre, k))
             stats["checked"] += 1
             loss = float(sets.loss[0])
@@ -571,10 +583,12 @@ class _Problem:
                        infos: list[dict], prefix: int, stats: dict, clock: "_Clock"):
         """Time-switched candidates: theta_LS for t < t_s, anchor a from t_s on, for the switch times of
         :func:`switch_times` (at most theta_LS's safe prefix) and every anchor. All of them are swept in the
-        original coordinates in ONE batched call; then, largest t_s first, the first ``switch_checks`` that
-        failed there are swept in the modal coordinates of their anchor's closed loop. The verified candidate with the largest t_s (lowest imitation loss among equals) is moved
-        to a later switch time by bisection toward the next larger t_s that failed (``switch_refine`` steps, in
-        the coordinates it verified in). Returns (theta, candidate, stats) or None."""
+        original coordinates in ONE batched call; then up to ``switch_checks`` that failed there (and could
+        beat the best verified one) are swept in the modal coordinates of their anchor's closed loop, anchor by
+        anchor in the order of the pure anchors' ``box_proxy`` score, latest switch first. The verified
+        candidate with the largest t_s (lowest imitation loss among equals) is moved to a later switch time by
+        bisection toward the next larger t_s that failed (``switch_refine`` steps, in the coordinates it
+        verified in). Returns (theta, candidate, stats) or None."""
         cfg = self.cfg
         n, m, H = self.model.n_state, len(self.low), self.H
         ident = identity_coordinates(n)
@@ -585,31 +599,40 @@ class _Problem:
             return None
         LS = self.imitation(Kc, bc)
         pre = self._sweep(Kc, bc, ident, stop_at_violation=True)
-        centre = self.init_box.mean(axis=1)
-        anchor_modal: dict[int, Coordinates] = {}    # one set of coordinates (one z-model compilation) per anchor
-        found: tuple | None = None         # (t_s, imitation, anchor, sets, coords)
+        best: tuple | None = None          # (t_s, imitation, anchor, sets, coords)
+
+        def better(t_s: int, imitation: float) -> bool:
+            return best is None or (t_s, -imitation) > (best[0], -best[1])
+
+        for i, (t_s, a) in enumerate(labels):       # verified in the original coordinates: no extra cost
+            if float(pre.loss[i]) == 0.0 and better(t_s, float(LS[i])):
+                best = (t_s, float(LS[i]), a, _take(pre, i), ident)
         checks = 0
-        for i in sorted(range(len(labels)), key=lambda j: (-labels[j][0], LS[j])):
-            t_s, a = labels[i]
-            if found is not None and t_s < found[0]:
-                break                      # a verified candidate with a later switch exists
-            if found is not None and LS[i] >= found[1]:
-                continue
-            if float(pre.loss[i]) == 0.0:
-                sets, coords = _take(pre, i), ident
-            elif cfg.coordinates != "identity" and checks < cfg.switch_checks and not clock.over():
-                if a not in anchor_modal:
-                    # near-repeated real eigenvalues merged (cartpole's LQR anchors need it, see sweep_own)
-                    anchor_modal[a] = modal_coordinates(closed_loop_matrix(self.model, Ka[a], ba[a], centre,
-                                                                           self.low, self.high), merge_gap=0.05)
-                sets, coords = self.sweep_own(Kc[i:i + 1], bc[i:i + 1], (anchor_modal[a],),
-                                              identity_sets=_take(pre, i), own=False)
-                checks += 1
-            else:
-                continue
-            log.debug("switched candidate t_s=%d anchor %d: box loss %.3g", t_s, a, float(sets.loss[0]))
-            if float(sets.loss[0]) == 0.0:
-                found = (t_s, float(LS[i]), a, sets, coords)
+        if cfg.coordinates != "identity" and cfg.switch_checks > 0:
+            # the rest in the modal coordinates of their anchor's closed loop, anchor by anchor (one z-model
+            # compilation each) in the order of the pure anchors' box_proxy score, latest switch first
+            _, centres = self.imitation(Ka, ba, centres=True)
+            proxy = box_proxy(self.model, Ka, ba, self.init_box, self.low, self.high, self.spec, centres)
+            for a in np.argsort(proxy, kind="stable"):
+                a = int(a)
+                mine = [i for i in range(len(labels)) if labels[i][1] == a and float(pre.loss[i]) != 0.0
+                        and better(labels[i][0], float(LS[i]))]
+                if not mine or checks >= cfg.switch_checks or clock.over():
+                    continue
+                coords_a = self.anchor_coordinates(Ka[a], ba[a])
+                if coords_a.identity:
+                    continue
+                for i in mine:                       # labels are ordered by decreasing t_s
+                    if checks >= cfg.switch_checks or clock.over():
+                        break
+                    sets = self._sweep(Kc[i:i + 1], bc[i:i + 1], coords_a, stop_at_violation=True)
+                    checks += 1
+                    log.debug("switched candidate t_s=%d anchor %d: box loss %.3g", labels[i][0], a,
+                              float(sets.loss[0]))
+                    if float(sets.loss[0]) == 0.0:
+                        best = (labels[i][0], float(LS[i]), a, sets, coords_a)
+                        break
+        found = best
         stats["switch_checks"] = checks
         if found is None:
             log.info("time-switched start: none of %d verified (t_s in %s)", len(labels), times)
