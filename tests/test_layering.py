@@ -30,6 +30,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("control",),
     ("shield",),
     ("train",),
+    ("deploy",),
     ("experiments",),
     ("velm",),  # the bare root facade: `import velm; velm.make(...)` (velm.train is the highest it exposes)
     ("bench",),
