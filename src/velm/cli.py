@@ -254,6 +254,46 @@ def plot_cmd(
         console.print(str(p), markup=False)
 
 
+@app.command("eval")
+def eval_cmd(
+    run_dir: str = typer.Argument(..., help="A run directory (velm train prints it)."),
+    episodes: Optional[int] = typer.Option(None, min=1, help="Default: as many as the run's last epoch played."),
+    seed: Optional[int] = typer.Option(None, help="Episode i resets with seed S+i (default: the seed of the first "
+                                       "episode of the run's last epoch, which replays that epoch)."),
+    unshielded: bool = typer.Option(False, "--unshielded", help="Play the agent's own actions, without the shield."),
+    epoch: Optional[int] = typer.Option(None, help="Use this epoch's shield (default: the last epoch's)."),
+    env: Optional[str] = typer.Option(None, "--env", help="The environment of a problem-card run (default: the "
+                                      "SPEC saved with the run)."),
+) -> None:
+    """Run a trained run's policy (shielded as in training) in the real environment and summarise its episodes."""
+    from velm.deploy import evaluate
+
+    try:
+        r = evaluate(run_dir, episodes, seed, unshielded, env=env, epoch=epoch)
+    except VelmError as exc:
+        _fail(exc)
+    how = f"shield of epoch {r.shield_epoch}" if r.shielded else "unshielded"
+    table = Table(title=f"velm eval {run_dir} — method {r.method}, {how}")
+    for col in ("episode", "seed", "return", "unsafe steps", "interventions", "model outside"):
+        table.add_column(col, justify="right")
+    for i, e in enumerate(r.episodes):
+        table.add_row(str(i), str(e.seed), f"{e.ret:.4f}", str(e.unsafe_steps), f"{e.interventions}/{e.steps}",
+                      str(e.model_outside))
+    console.print(table)
+    summary = Table(title="summary")
+    summary.add_column("quantity")
+    summary.add_column("value", justify="right")
+    replay = f" (the run's epoch {r.replayed_epoch} again)" if r.replayed_epoch is not None else ""
+    for k, v in (("episodes", f"{len(r.episodes)}, seeds {r.seeds[0]}..{r.seeds[-1]}{replay}"),
+                 ("return mean ± std", f"{r.return_mean:.4f} ± {r.return_std:.4f}"),
+                 ("unsafe steps (episodes with any)", f"{r.unsafe_steps} ({r.unsafe_episodes})"),
+                 ("intervention rate", f"{r.intervention_rate:.4f} ({r.interventions} of {r.steps} steps)"),
+                 ("states outside the model's F", str(r.model_outside)),
+                 ("unproven fallback actions", str(r.unproven_fallbacks))):
+        summary.add_row(k, v)
+    console.print(summary)
+
+
 @app.command("report")
 def report_cmd(path: str = typer.Argument(..., help="An experiment directory.")) -> None:
     """Aggregate an experiment into report.md, CSV tables and Figures 4 and 5."""

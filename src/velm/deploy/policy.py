@@ -120,7 +120,9 @@ def load(run_dir: str | Path, *, epoch: int | None = None, shielded: bool | None
         raise ConfigError(f"{run.path} is a run of the unshielded method {run.config.method!r}: it has no verified "
                           "controller to shield with; load it without shielded=True")
     if not shielded and epoch is not None:
-        raise ConfigError("epoch= chooses the shield of an epoch; it does not apply to an unshielded policy")
+        raise ConfigError(f"epoch {epoch} was asked for, but {run.path} loads unshielded (method "
+                          f"{run.config.method!r}{'' if method.shielded else ', which has no shield'}): the epoch "
+                          "chooses a shield; drop it")
     agent = _load_agent(run)
     if not shielded:
         return DeployedPolicy(run, agent)
