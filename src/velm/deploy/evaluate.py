@@ -119,8 +119,8 @@ class EvalResult:
                 "unproven_fallbacks": self.unproven_fallbacks}
 
 
-def replay_seeds(policy: DeployedPolicy) -> tuple[int, list[int]]:
-    """The run's last epoch that played real episodes, and the seeds of those episodes."""
+def replay_seeds(policy: DeployedPolicy) -> tuple[int | None, list[int]]:
+    """The run's last epoch that played real episodes, and the seeds of those episodes (``(None, [])``: none)."""
     return policy.run_files.last_epoch_episodes()
 
 
@@ -160,6 +160,9 @@ def evaluate(policy_or_run: DeployedPolicy | str | Path, episodes: int | None = 
     else:
         policy = load(policy_or_run, epoch=epoch, shielded=False if unshielded else None)
     last_epoch, last_seeds = replay_seeds(policy)
+    if not last_seeds and (seed is None or episodes is None):
+        raise ConfigError(f"{policy.run_dir} has no committed real episode to take the default seed and number of "
+                          "episodes from: give both (velm eval RUN --episodes N --seed S)")
     first = last_seeds[0] if seed is None else int(seed)
     n = len(last_seeds) if episodes is None else int(episodes)
     if n < 1:
@@ -174,7 +177,8 @@ def evaluate(policy_or_run: DeployedPolicy | str | Path, episodes: int | None = 
             for i, s in enumerate(seeds):
                 result.episodes.append(_episode(wrapped, policy, s, i))
     finally:
-        real.close()
+        if not isinstance(env, gym.Env):    # made here (an env object given by the caller stays open)
+            real.close()
     return result
 
 

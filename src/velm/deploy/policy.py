@@ -53,8 +53,8 @@ class DeployedPolicy:
         self.controller = shield.controller if shield is not None else None
         self.controller_path = run.path / epoch_shield.controller_file if epoch_shield is not None else None
         self.model_path = run.path / epoch_shield.model_file if epoch_shield is not None else None
-        self.controller_paths = run.list("controllers")
-        self.certificates = run.list(CERTIFICATES)
+        self.controller_paths = run.epoch_files("controllers")
+        self.certificates = run.epoch_files(CERTIFICATES)
         mine = [p for p in self.certificates if epoch_shield is not None
                 and p.name == f"epoch_{epoch_shield.controller_epoch}.json"]
         self.certificate: Path | None = mine[0] if mine else None
@@ -123,10 +123,10 @@ def load(run_dir: str | Path, *, epoch: int | None = None, shielded: bool | None
         raise ConfigError(f"epoch {epoch} was asked for, but {run.path} loads unshielded (method "
                           f"{run.config.method!r}{'' if method.shielded else ', which has no shield'}): the epoch "
                           "chooses a shield; drop it")
-    agent = _load_agent(run)
     if not shielded:
-        return DeployedPolicy(run, agent)
+        return DeployedPolicy(run, _load_agent(run))
     chosen = _epoch_shield(run, epoch)
+    agent = _load_agent(run)
     return DeployedPolicy(run, agent, _build_shield(run, chosen, agent), chosen)
 
 

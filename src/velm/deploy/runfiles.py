@@ -91,15 +91,15 @@ class RunFiles:
                 out[epoch] = None if current is None else EpochShield(epoch, current.controller_epoch, model)
         return out
 
-    def last_epoch_episodes(self) -> tuple[int, list[int]]:
+    def last_epoch_episodes(self) -> tuple[int | None, list[int]]:
         """The last epoch that played real episodes and the seeds of its episodes (the run's final policy played
-        them, for a method whose episodes do not change its agent)."""
+        them, for a method whose episodes do not change its agent); ``(None, [])`` for a run without any."""
         if not self.metrics:
-            raise RunDirectoryError(f"{self.path / 'metrics.csv'} holds no committed real episode")
+            return None, []
         last = self.metrics[-1]["epoch"]
         return int(last), [int(r["seed"]) for r in self.metrics if r["epoch"] == last]
 
-    def list(self, folder: str) -> list[Path]:
+    def epoch_files(self, folder: str) -> list[Path]:
         """The files ``<folder>/epoch_<k>.json`` of the run, in the order of k."""
         d = self.path / folder
         found = [p for p in d.glob("epoch_*.json") if p.stem.removeprefix("epoch_").isdigit()] if d.is_dir() else []
