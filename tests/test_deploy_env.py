@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+from velm.benchmarks import card
 from velm.deploy import evaluate, load
 from velm.errors import ConfigError
 from velm.train import train
@@ -20,7 +21,8 @@ CARD = str(ROOT / "examples" / "gym_pendulum_angle.yaml")
 
 # as in test_byo_env.py: 4 random episodes of 40 steps, then one epoch of 2 shielded episodes
 TINY = {
-    "card.horizon": 40, "real_episodes": 6, "random_episodes": 4, "episodes_per_epoch": 2, "max_epochs": 1, "verify_retries": 0,
+    "card.horizon": 40, "real_episodes": 6, "random_episodes": 4, "episodes_per_epoch": 2, "max_epochs": 1,
+    "verify_retries": 0,
     "sac.steps_per_epoch": 300, "sac.eval_every": 150, "sac.learning_starts": 100, "sac.eval_episodes": 1,
     "sac.batch_size": 64, "sac.net_arch": "16,16", "distill.max_iters": 2, "distill.max_seconds": 4,
     "distill.rollouts": 10,
@@ -57,7 +59,8 @@ def test_an_environment_given_as_an_object_must_be_given_again(problem_run):
         evaluate(policy, episodes=1)
 
 
-def test_a_benchmark_run_takes_no_environment(tmp_path):
-    run = train("pendulum", "quick", seed=0, out=tmp_path, plots=False, method="sac", **{**TINY, "real_episodes": 4}).path
+def test_a_benchmark_run_takes_no_environment(problem_run):
+    policy = load(problem_run)
+    policy.card = card("pendulum")                          # as a run on a card with its own dynamics
     with pytest.raises(ConfigError, match="takes no env"):
-        evaluate(run, episodes=1, env=SPEC)
+        evaluate(policy, episodes=1, env=SPEC)
