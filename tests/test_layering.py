@@ -30,6 +30,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("control", "mbppo"),
     ("shield", "spice"),
     ("train",),
+    ("deploy",),
     ("experiments",),
     ("velm",),  # the bare root facade: `import velm; velm.make(...)` (velm.train is the highest it exposes)
     ("bench",),
