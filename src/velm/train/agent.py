@@ -1,18 +1,22 @@
-"""The stable-baselines3 SAC agent's lifecycle: create, save and load it with its replay buffer, log into the
-run directory, train it on a learned model with early stopping, and feed it real transitions."""
+"""The SAC agent's lifecycle (stable-baselines3's, or sbx-rl's JAX SAC with ``sac.backend=sbx``): create, save
+and load it with its replay buffer, log into the run directory, train it on a learned model with early stopping,
+and feed it real transitions."""
 
 from __future__ import annotations
 
 import io
+import os
 import time
 from typing import Any
 
 import numpy as np
 
 from velm.benchmarks import Transitions
+from velm.errors import ConfigError
+from velm.train.config import SAC_BACKENDS
 
-__all__ = ["EarlyStopping", "new_sac", "load_sac", "sac_bytes", "AGENT_FILES", "model_env", "train_on_model",
-           "feed_replay"]
+__all__ = ["EarlyStopping", "sac_class", "sac_kwargs", "new_sac", "load_sac", "sac_bytes", "AGENT_FILES",
+           "model_env", "train_on_model", "feed_replay"]
 
 _AGENT_FILE = "checkpoint/sac.zip"
 _REPLAY_FILE = "checkpoint/replay.pkl"
@@ -38,12 +42,31 @@ class EarlyStopping:
         return self.stale >= self.patience
 
 
-def _sac_kwargs(ctx) -> dict:
-    s = ctx.cfg.sac
+def sac_class(backend: str):
+    """The SAC class of ``backend`` (:data:`velm.train.config.SAC_BACKENDS`): stable-baselines3's (torch) or
+    sbx-rl's (JAX, the ``jax`` extra; it runs on the CPU with one XLA thread unless ``XLA_FLAGS`` or
+    ``JAX_PLATFORMS`` say otherwise before JAX is first imported)."""
+    if backend == "sb3":
+        from stable_baselines3 import SAC
+
+        return SAC
+    if backend != "sbx":
+        raise ConfigError(f"unknown SAC backend {backend!r}; backends: {', '.join(SAC_BACKENDS)}")
+    os.environ.setdefault("JAX_PLATFORMS", "cpu")
+    os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+    try:
+        from sbx import SAC
+    except ImportError as exc:
+        raise ConfigError(f"sac.backend=sbx needs sbx-rl (JAX): pip install 'velm[jax]' ({exc})") from exc
+    return SAC
+
+
+def sac_kwargs(s, seed: int) -> dict:
+    """The SAC constructor's keyword arguments for the settings ``s`` (a :class:`SACConfig`) and ``seed``."""
     return dict(learning_rate=s.learning_rate, buffer_size=s.buffer_size, batch_size=s.batch_size,
                 use_sde=s.use_sde, gamma=s.gamma, learning_starts=s.learning_starts, train_freq=s.train_freq,
                 gradient_steps=s.gradient_steps, policy_kwargs={"net_arch": list(s.net_arch)},
-                seed=ctx.cfg.seed, device="cpu", verbose=0)
+                seed=seed, device="cpu", verbose=0)
 
 
 def _attach_logger(ctx, agent) -> None:
@@ -63,9 +86,7 @@ def _attach_logger(ctx, agent) -> None:
 
 def new_sac(ctx, env: Any):
     """A fresh SAC agent on ``env`` with the run's settings and seed, logging into the run directory."""
-    from stable_baselines3 import SAC
-
-    agent = SAC("MlpPolicy", env, **_sac_kwargs(ctx))
+    agent = sac_class(ctx.cfg.sac.backend)("MlpPolicy", env, **sac_kwargs(ctx.cfg.sac, ctx.cfg.seed))
     _attach_logger(ctx, agent)
     return agent
 
@@ -85,13 +106,24 @@ def sac_bytes(agent: Any) -> dict[str, bytes]:
     return {_AGENT_FILE: zipped.getvalue(), _REPLAY_FILE: replay.getvalue()}
 
 
+def _restore_jax_keys(agent: Any, path: Any) -> None:
+    """sbx's ``load`` re-seeds the algorithm's JAX key from the seed: put back the saved keys (the algorithm's
+    and its policy's), so that a resumed run continues the uninterrupted run's random streams."""
+    from stable_baselines3.common.save_util import load_from_zip_file
+
+    data = load_from_zip_file(path, device="cpu")[0]
+    agent.key = data["key"]
+    agent.policy.key, agent.policy.noise_key = data["policy"].key, data["policy"].noise_key
+
+
 def load_sac(ctx, env: Any):
     """The checkpointed agent attached to ``env`` (None when the checkpoint holds none)."""
     if not ctx.rd.exists(_AGENT_FILE):
         return None
-    from stable_baselines3 import SAC
-
-    agent = SAC.load(ctx.rd.path / _AGENT_FILE, env=env, device="cpu")
+    backend = ctx.cfg.sac.backend
+    agent = sac_class(backend).load(ctx.rd.path / _AGENT_FILE, env=env, device="cpu")
+    if backend == "sbx":
+        _restore_jax_keys(agent, ctx.rd.path / _AGENT_FILE)
     if ctx.rd.exists(_REPLAY_FILE):
         agent.load_replay_buffer(ctx.rd.path / _REPLAY_FILE)
     _attach_logger(ctx, agent)

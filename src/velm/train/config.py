@@ -3,6 +3,7 @@ model learning, card overrides), per-benchmark presets, and ``key=value`` overri
 
 from __future__ import annotations
 
+import importlib.util
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
@@ -13,12 +14,16 @@ from velm.model.config import LearnConfig
 from velm.reach.options import MAX_ORDER
 from velm.train import methods
 
-__all__ = ["SACConfig", "CardOverrides", "TrainConfig", "preset", "apply_overrides", "resolve_run_card", "PRESETS"]
+__all__ = ["SAC_BACKENDS", "SACConfig", "CardOverrides", "TrainConfig", "preset", "apply_overrides", "resolve_run_card", "PRESETS"]
+
+
+#: SAC implementations: stable-baselines3 (torch, the default) and sbx-rl (JAX, ``pip install 'velm[jax]'``)
+SAC_BACKENDS = ("sb3", "sbx")
 
 
 @dataclass(frozen=True)
 class SACConfig:
-    """stable-baselines3 SAC settings (the artifact's, shared/benchmarks.md, scaled down in ``quick``)."""
+    """SAC settings (the artifact's, shared/benchmarks.md, scaled down in ``quick``)."""
 
     net_arch: tuple[int, ...] = (256, 256)
     learning_rate: float = 3e-4
@@ -34,8 +39,16 @@ class SACConfig:
     eval_every: int = 2_000            #: model steps between evaluations for early stopping
     eval_episodes: int = 4             #: model episodes per evaluation
     patience: int = 3                  #: evaluations without improvement before stopping the epoch early
+    backend: str = "sb3"               #: a name of SAC_BACKENDS
 
     def __post_init__(self) -> None:
+        if self.backend not in SAC_BACKENDS:
+            raise ConfigError(f"sac.backend must be one of {', '.join(SAC_BACKENDS)}, got {self.backend!r}")
+        if self.backend == "sbx" and importlib.util.find_spec("sbx") is None:
+            raise ConfigError("sac.backend=sbx needs sbx-rl (JAX), which is not installed: pip install 'velm[jax]'")
+        if self.backend == "sbx" and self.use_sde:
+            raise ConfigError("sac.backend=sbx has no gSDE (its use_sde reuses one noise key, and a resumed run "
+                              "would not repeat the uninterrupted one): set sac.use_sde=false as well")
         if not self.net_arch or any(h < 1 for h in self.net_arch):
             raise ConfigError(f"sac.net_arch must be positive layer sizes, got {self.net_arch}")
         for k in ("learning_rate", "batch_size", "buffer_size", "n_envs", "steps_per_epoch", "eval_every",

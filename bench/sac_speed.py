@@ -1,0 +1,143 @@
+"""Policy training speed on the learned model: SAC configurations side by side, per benchmark.
+
+    OMP_NUM_THREADS=1 python bench/sac_speed.py --benchmarks pendulum,cartpole,obstacle --steps 20000 --repeats 2
+
+Each benchmark's model is learned by ``velm.model.learn`` from 4 random real episodes (as epoch 0 of a velm run
+does). Each configuration trains a fresh agent of the quick preset (its network, learning rate, buffer, gSDE)
+for ``--steps`` model steps on ``VectorModelEnv`` with the configuration's number of model copies, batch size
+and gradient steps, then is evaluated on the model: the mean deterministic return of ``--eval-episodes``
+episodes (stable-baselines3's ``evaluate_policy``) and the fraction of ``--unsafe-episodes`` deterministic model
+episodes with a step that violates the card's safety formula. Configurations run interleaved (repeat r of
+every configuration before repeat r + 1) so that the machine's load hits them alike; the table holds medians
+over the repeats, the wall-time ratio to the first configuration, and the 1-minute load average before and
+after. ``sbx`` rows (the JAX SAC of sbx-rl, without gSDE, which sbx lacks) appear when ``sbx`` is importable; JAX runs
+on one CPU thread like torch. The wall time of a JAX row includes its compilation (once per process and shape).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import time
+from dataclasses import replace
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+
+import numpy as np  # noqa: E402
+
+#: name -> (backend, SACConfig fields replaced in the quick preset, multiple of --steps); the first row is the
+#: quick preset itself (n: model copies, b: batch size, g: gradient steps per step of all copies)
+CONFIGS: dict[str, tuple[str, dict, int]] = {
+    "sb3 quick (n4 b128 g1)": ("sb3", {}, 1),
+    "sb3 n16 b256 g1": ("sb3", {"n_envs": 16, "batch_size": 256}, 1),
+    "sb3 n16 b128 g4": ("sb3", {"n_envs": 16, "gradient_steps": 4}, 1),
+    "sb3 n64 b1024 g4": ("sb3", {"n_envs": 64, "batch_size": 1024, "gradient_steps": 4}, 1),
+    "sbx n4 b128 g1": ("sbx", {"use_sde": False}, 1),
+    "sbx n16 b128 g4": ("sbx", {"n_envs": 16, "gradient_steps": 4, "use_sde": False}, 1),
+    "sbx n16 b256 g4": ("sbx", {"n_envs": 16, "batch_size": 256, "gradient_steps": 4, "use_sde": False}, 1),
+}
+
+
+def _loadavg() -> float:
+    with open("/proc/loadavg") as f:
+        return float(f.read().split()[0])
+
+
+def _have_sbx() -> bool:
+    try:
+        import sbx  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def run_config(card, model, sac, steps: int, seed: int, eval_episodes: int,
+               unsafe_episodes: int) -> dict:
+    """Train one fresh agent for ``steps`` model steps; its wall seconds, updates, return and unsafe fraction."""
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    from velm.model import VectorModelEnv
+    from velm.train.agent import sac_class, sac_kwargs
+
+    env = VectorModelEnv(model, card, num_envs=sac.n_envs, seed=seed)
+    t0 = time.perf_counter()
+    agent = sac_class(sac.backend)("MlpPolicy", env, **sac_kwargs(sac, seed))
+    agent.learn(total_timesteps=steps, progress_bar=False)
+    seconds = time.perf_counter() - t0
+    eval_env = VecMonitor(VectorModelEnv(model, card, num_envs=1, seed=10_007 + seed))
+    ret, _ = evaluate_policy(agent, eval_env, n_eval_episodes=eval_episodes, deterministic=True)
+    sim = VectorModelEnv(model, card, num_envs=unsafe_episodes, seed=20_011 + seed)
+    out = sim.rollout(lambda S, t: agent.predict(S, deterministic=True)[0])
+    unsafe = float(np.mean(np.any(out["costs"] > 0, axis=0)))
+    return {"seconds": seconds, "updates": int(agent._n_updates), "return": float(ret), "unsafe": unsafe}
+
+
+def bench(names: list[str], configs: dict[str, tuple[str, dict, int]], steps: int, repeats: int, eval_episodes: int,
+          unsafe_episodes: int, seed: int = 0) -> list[dict]:
+    """One row per (benchmark, configuration): medians over ``repeats`` interleaved runs."""
+    import torch
+
+    from velm.bench.shield import learned_model
+    from velm.benchmarks import resolve_card
+    from velm.train.config import preset
+
+    torch.set_num_threads(1)
+    rows = []
+    for name in names:
+        card = resolve_card(name)
+        model = learned_model(card, seed=seed)
+        quick = preset(name).sac
+        runs: dict[str, list[dict]] = {c: [] for c in configs}
+        load0 = _loadavg()
+        for r in range(repeats):
+            for label, (backend, fields, factor) in configs.items():
+                res = run_config(card, model, replace(quick, **fields, backend=backend), factor * steps, seed + r,
+                                 eval_episodes, unsafe_episodes)
+                runs[label].append(res)
+                print(f"# {name} {label} repeat {r}: {res}", flush=True)
+        load1 = _loadavg()
+        base = None
+        for label in configs:
+            med = {k: statistics.median(x[k] for x in runs[label]) for k in ("seconds", "updates", "return",
+                                                                                "unsafe")}
+            base = med["seconds"] if base is None else base
+            rows.append({"benchmark": name, "config": label, **med, "ratio": med["seconds"] / base,
+                         "returns": [x["return"] for x in runs[label]], "load": (load0, load1)})
+    return rows
+
+
+def format_table(rows: list[dict], steps: int) -> str:
+    head = (f"| benchmark | configuration | wall s / {steps} steps | vs quick | updates | return (median) | "
+            "returns | unsafe episodes | load 1m |")
+    lines = [head, "|" + "---|" * 9]
+    for r in rows:
+        rets = ", ".join(f"{x:.1f}" for x in r["returns"])
+        lines.append(f"| {r['benchmark']} | {r['config']} | {r['seconds']:.1f} | {r['ratio']:.2f}x | "
+                     f"{r['updates']:.0f} | {r['return']:.1f} | {rets} | {r['unsafe']:.2f} | "
+                     f"{r['load'][0]:.1f} → {r['load'][1]:.1f} |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--benchmarks", default="pendulum,cartpole,obstacle")
+    ap.add_argument("--steps", type=int, default=20_000, help="model steps per training run")
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--configs", default="", help="comma-separated configuration names (default: all)")
+    ap.add_argument("--eval-episodes", type=int, default=10)
+    ap.add_argument("--unsafe-episodes", type=int, default=100)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    wanted = [c for c in args.configs.split(",") if c]
+    configs = {k: v for k, v in CONFIGS.items() if (not wanted or k in wanted) and (v[0] == "sb3" or _have_sbx())}
+    rows = bench(args.benchmarks.split(","), configs, args.steps, args.repeats, args.eval_episodes,
+                 args.unsafe_episodes, args.seed)
+    print(format_table(rows, args.steps))
+
+
+if __name__ == "__main__":
+    main()
