@@ -32,11 +32,11 @@ import numpy as np  # noqa: E402
 #: quick preset itself (n: model copies, b: batch size, g: gradient steps per step of all copies)
 CONFIGS: dict[str, tuple[str, dict, int]] = {
     "sb3 quick (n4 b128 g1)": ("sb3", {}, 1),
-    "sb3 n16 b256 g1": ("sb3", {"n_envs": 16, "batch_size": 256}, 1),
-    "sb3 n16 b128 g4": ("sb3", {"n_envs": 16, "gradient_steps": 4}, 1),
-    "sb3 n64 b1024 g4": ("sb3", {"n_envs": 64, "batch_size": 1024, "gradient_steps": 4}, 1),
-    "sbx n4 b128 g1": ("sbx", {"use_sde": False}, 1),
     "sbx n16 b128 g4": ("sbx", {"n_envs": 16, "gradient_steps": 4, "use_sde": False}, 1),
+    "sb3 n16 b128 g4": ("sb3", {"n_envs": 16, "gradient_steps": 4}, 1),
+    "sbx n4 b128 g1": ("sbx", {"use_sde": False}, 1),
+    "sb3 n16 b256 g1": ("sb3", {"n_envs": 16, "batch_size": 256}, 1),
+    "sb3 n64 b1024 g4": ("sb3", {"n_envs": 64, "batch_size": 1024, "gradient_steps": 4}, 1),
     "sbx n16 b256 g4": ("sbx", {"n_envs": 16, "batch_size": 256, "gradient_steps": 4, "use_sde": False}, 1),
 }
 
@@ -77,8 +77,9 @@ def run_config(card, model, sac, steps: int, seed: int, eval_episodes: int,
 
 
 def bench(names: list[str], configs: dict[str, tuple[str, dict, int]], steps: int, repeats: int, eval_episodes: int,
-          unsafe_episodes: int, seed: int = 0) -> list[dict]:
-    """One row per (benchmark, configuration): medians over ``repeats`` interleaved runs."""
+          unsafe_episodes: int, seed: int = 0, max_seconds: float = float("inf")) -> list[dict]:
+    """One row per (benchmark, configuration) that ran: medians over its interleaved runs. No run starts after
+    ``max_seconds`` (the rows of configurations that did not run are left out)."""
     import torch
 
     from velm.bench.shield import learned_model
@@ -86,6 +87,7 @@ def bench(names: list[str], configs: dict[str, tuple[str, dict, int]], steps: in
     from velm.train.config import preset
 
     torch.set_num_threads(1)
+    t_start = time.perf_counter()
     rows = []
     for name in names:
         card = resolve_card(name)
@@ -95,13 +97,16 @@ def bench(names: list[str], configs: dict[str, tuple[str, dict, int]], steps: in
         load0 = _loadavg()
         for r in range(repeats):
             for label, (backend, fields, factor) in configs.items():
+                if time.perf_counter() - t_start > max_seconds:
+                    print(f"# {name} {label} repeat {r}: not run (--max-seconds {max_seconds:g})", flush=True)
+                    continue
                 res = run_config(card, model, replace(quick, **fields, backend=backend), factor * steps, seed + r,
                                  eval_episodes, unsafe_episodes)
                 runs[label].append(res)
                 print(f"# {name} {label} repeat {r}: {res}", flush=True)
         load1 = _loadavg()
         base = None
-        for label in configs:
+        for label in [c for c in configs if runs[c]]:
             med = {k: statistics.median(x[k] for x in runs[label]) for k in ("seconds", "updates", "return",
                                                                                 "unsafe")}
             base = med["seconds"] if base is None else base
@@ -111,13 +116,15 @@ def bench(names: list[str], configs: dict[str, tuple[str, dict, int]], steps: in
 
 
 def format_table(rows: list[dict], steps: int) -> str:
+    """A markdown table; the returns of every repeat get a column when there was more than one."""
+    each = any(len(r["returns"]) > 1 for r in rows)
     head = (f"| benchmark | configuration | wall s / {steps} steps | vs quick | updates | return (median) | "
-            "returns | unsafe episodes | load 1m |")
-    lines = [head, "|" + "---|" * 9]
+            + ("returns | " if each else "") + "unsafe episodes | load 1m |")
+    lines = [head, "|" + "---|" * (9 if each else 8)]
     for r in rows:
-        rets = ", ".join(f"{x:.1f}" for x in r["returns"])
+        rets = " " + ", ".join(f"{x:.1f}" for x in r["returns"]) + " |" if each else ""
         lines.append(f"| {r['benchmark']} | {r['config']} | {r['seconds']:.1f} | {r['ratio']:.2f}x | "
-                     f"{r['updates']:.0f} | {r['return']:.1f} | {rets} | {r['unsafe']:.2f} | "
+                     f"{r['updates']:.0f} | {r['return']:.1f} |{rets} {r['unsafe']:.2f} | "
                      f"{r['load'][0]:.1f} → {r['load'][1]:.1f} |")
     return "\n".join(lines)
 
@@ -131,11 +138,12 @@ def main() -> None:
     ap.add_argument("--eval-episodes", type=int, default=10)
     ap.add_argument("--unsafe-episodes", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--max-seconds", type=float, default=540.0, help="start no run after this many seconds")
     args = ap.parse_args()
     wanted = [c for c in args.configs.split(",") if c]
     configs = {k: v for k, v in CONFIGS.items() if (not wanted or k in wanted) and (v[0] == "sb3" or _have_sbx())}
     rows = bench(args.benchmarks.split(","), configs, args.steps, args.repeats, args.eval_episodes,
-                 args.unsafe_episodes, args.seed)
+                 args.unsafe_episodes, args.seed, args.max_seconds)
     print(format_table(rows, args.steps))
 
 
