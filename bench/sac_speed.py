@@ -1,6 +1,6 @@
 """Policy training speed on the learned model: SAC configurations side by side, per benchmark.
 
-    OMP_NUM_THREADS=1 python bench/sac_speed.py --benchmarks pendulum,cartpole,obstacle --steps 20000 --repeats 2
+    OMP_NUM_THREADS=1 python bench/sac_speed.py --benchmarks obstacle --steps 10000 --repeats 1 --max-seconds 420
 
 Each benchmark's model is learned by ``velm.model.learn`` from 4 random real episodes (as epoch 0 of a velm run
 does). Each configuration trains a fresh agent of the quick preset (its network, learning rate, buffer, gSDE)
@@ -10,34 +10,35 @@ episodes (stable-baselines3's ``evaluate_policy``) and the fraction of ``--unsaf
 episodes with a step that violates the card's safety formula. Configurations run interleaved (repeat r of
 every configuration before repeat r + 1) so that the machine's load hits them alike; the table holds medians
 over the repeats, the wall-time ratio to the first configuration, and the 1-minute load average before and
-after. ``sbx`` rows (the JAX SAC of sbx-rl, without gSDE, which sbx lacks) appear when ``sbx`` is importable; JAX runs
-on one CPU thread like torch. The wall time of a JAX row includes its compilation (once per process and shape).
+after. ``sbx`` rows (the JAX SAC of sbx-rl, without gSDE, which sbx lacks) appear when ``sbx`` is importable;
+JAX runs on one CPU thread like torch (``velm.train.agent.sac_class``). The wall time of a JAX row includes its
+compilation (once per process and shape). No run starts after ``--max-seconds``; the configurations it leaves
+out get no row.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import os
 import statistics
 import time
 from dataclasses import replace
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
-os.environ.setdefault("JAX_PLATFORMS", "cpu")
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
 
 import numpy as np  # noqa: E402
 
-#: name -> (backend, SACConfig fields replaced in the quick preset, multiple of --steps); the first row is the
-#: quick preset itself (n: model copies, b: batch size, g: gradient steps per step of all copies)
-CONFIGS: dict[str, tuple[str, dict, int]] = {
-    "sb3 quick (n4 b128 g1)": ("sb3", {}, 1),
-    "sbx n16 b128 g4": ("sbx", {"n_envs": 16, "gradient_steps": 4, "use_sde": False}, 1),
-    "sb3 n16 b128 g4": ("sb3", {"n_envs": 16, "gradient_steps": 4}, 1),
-    "sbx n4 b128 g1": ("sbx", {"use_sde": False}, 1),
-    "sb3 n16 b256 g1": ("sb3", {"n_envs": 16, "batch_size": 256}, 1),
-    "sb3 n64 b1024 g4": ("sb3", {"n_envs": 64, "batch_size": 1024, "gradient_steps": 4}, 1),
-    "sbx n16 b256 g4": ("sbx", {"n_envs": 16, "batch_size": 256, "gradient_steps": 4, "use_sde": False}, 1),
+#: name -> (backend, SACConfig fields replaced in the quick preset); the first row is the quick preset itself
+#: (n: model copies, b: batch size, g: gradient steps per step of all copies)
+CONFIGS: dict[str, tuple[str, dict]] = {
+    "sb3 quick (n4 b128 g1)": ("sb3", {}),
+    "sbx n16 b128 g4": ("sbx", {"n_envs": 16, "gradient_steps": 4, "use_sde": False}),
+    "sb3 n16 b128 g4": ("sb3", {"n_envs": 16, "gradient_steps": 4}),
+    "sbx n4 b128 g1": ("sbx", {"use_sde": False}),
+    "sb3 n16 b256 g1": ("sb3", {"n_envs": 16, "batch_size": 256}),
+    "sb3 n64 b1024 g4": ("sb3", {"n_envs": 64, "batch_size": 1024, "gradient_steps": 4}),
+    "sbx n16 b256 g4": ("sbx", {"n_envs": 16, "batch_size": 256, "gradient_steps": 4, "use_sde": False}),
 }
 
 
@@ -47,15 +48,10 @@ def _loadavg() -> float:
 
 
 def _have_sbx() -> bool:
-    try:
-        import sbx  # noqa: F401
-    except ImportError:
-        return False
-    return True
+    return importlib.util.find_spec("sbx") is not None     # not imported here: velm.train.agent sets JAX up first
 
 
-def run_config(card, model, sac, steps: int, seed: int, eval_episodes: int,
-               unsafe_episodes: int) -> dict:
+def run_config(card, model, sac, steps: int, seed: int, eval_episodes: int, unsafe_episodes: int) -> dict:
     """Train one fresh agent for ``steps`` model steps; its wall seconds, updates, return and unsafe fraction."""
     from stable_baselines3.common.evaluation import evaluate_policy
     from stable_baselines3.common.vec_env import VecMonitor
@@ -76,7 +72,7 @@ def run_config(card, model, sac, steps: int, seed: int, eval_episodes: int,
     return {"seconds": seconds, "updates": int(agent._n_updates), "return": float(ret), "unsafe": unsafe}
 
 
-def bench(names: list[str], configs: dict[str, tuple[str, dict, int]], steps: int, repeats: int, eval_episodes: int,
+def bench(names: list[str], configs: dict[str, tuple[str, dict]], steps: int, repeats: int, eval_episodes: int,
           unsafe_episodes: int, seed: int = 0, max_seconds: float = float("inf")) -> list[dict]:
     """One row per (benchmark, configuration) that ran: medians over its interleaved runs. No run starts after
     ``max_seconds`` (the rows of configurations that did not run are left out)."""
@@ -96,11 +92,11 @@ def bench(names: list[str], configs: dict[str, tuple[str, dict, int]], steps: in
         runs: dict[str, list[dict]] = {c: [] for c in configs}
         load0 = _loadavg()
         for r in range(repeats):
-            for label, (backend, fields, factor) in configs.items():
+            for label, (backend, fields) in configs.items():
                 if time.perf_counter() - t_start > max_seconds:
                     print(f"# {name} {label} repeat {r}: not run (--max-seconds {max_seconds:g})", flush=True)
                     continue
-                res = run_config(card, model, replace(quick, **fields, backend=backend), factor * steps, seed + r,
+                res = run_config(card, model, replace(quick, **fields, backend=backend), steps, seed + r,
                                  eval_episodes, unsafe_episodes)
                 runs[label].append(res)
                 print(f"# {name} {label} repeat {r}: {res}", flush=True)

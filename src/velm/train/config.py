@@ -14,7 +14,7 @@ from velm.model.config import LearnConfig
 from velm.reach.options import MAX_ORDER
 from velm.train import methods
 
-__all__ = ["SAC_BACKENDS", "SACConfig", "CardOverrides", "TrainConfig", "preset", "apply_overrides", "resolve_run_card", "PRESETS"]
+__all__ = ["SACConfig", "CardOverrides", "TrainConfig", "preset", "apply_overrides", "resolve_run_card", "PRESETS"]
 
 
 #: SAC implementations: stable-baselines3 (torch, the default) and sbx-rl (JAX, ``pip install 'velm[jax]'``)
