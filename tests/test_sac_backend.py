@@ -63,3 +63,16 @@ def test_an_sbx_run_checkpoints_its_jax_agent_and_resumes_to_the_uninterrupted_r
     run_dir = next((tmp_path / "cut").iterdir())
     resumed = train(resume=run_dir, plots=False)
     assert resumed.metrics == whole.metrics
+
+
+@pytest.mark.skipif(not HAVE_SBX, reason="sbx-rl (the jax extra) is not installed")
+def test_the_sac_baseline_learns_in_the_real_environment_with_sbx(tmp_path):
+    from sbx import SAC
+
+    opts = {"card.horizon": 40, "real_episodes": 4, "episodes_per_epoch": 2, "max_epochs": 2,
+            "sac.learning_starts": 20, "sac.batch_size": 32, "sac.net_arch": "16,16", "sac.backend": "sbx",
+            "sac.use_sde": False}
+    result = train("pendulum", "quick", method="sac", seed=0, out=tmp_path, plots=False, **opts)
+    assert [int(m["steps"]) for m in result.metrics] == [40] * 4
+    agent = SAC.load(result.path / "checkpoint" / "sac.zip")
+    assert agent.num_timesteps == 160 and agent._n_updates > 0
