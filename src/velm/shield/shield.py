@@ -1,32 +1,43 @@
-"""The runtime shield of paper Algorithm 2.
+"""The runtime shield of paper Algorithm 2, over several verified tubes.
 
-The verified sets are boxes B_i in coordinates z = T s (T = I unless the distillation chose modal coordinates;
-"s in B_i" means that the sound enclosure of T s lies in B_i). At state s and time t the shield lets the
-neural action a_NN through iff the sound enclosure of T F(s, a_NN), F(s, a) = f(s, a) + [-eps, eps], lies
-inside some verified box B_j with j <= t+1 (boxes whose formula
-loss is not 0, such as an initial box inside the unsafe set, are never targets). Otherwise it plays the
-verified controller pi_theta(s, i) for the largest i <= min(t, H-1) with s in B_i. Because the boxes are
-inductive (F(B_i, pi_theta(., i)) inside B_{i+1}), every state of a rollout whose transitions stay inside F
-lies in the union of B_0..B_t, hence satisfies the formula (Lemma 1).
+A *tube* is one verified controller pi_k with its inductive boxes B^k_0..B^k_H in coordinates z = T_k s
+(T_k = I unless the distillation chose modal coordinates; "s in B^k_i" means that the sound enclosure of
+T_k s lies in B^k_i). Every tube the shield holds is verified (or re-checked) for the same model with its eps,
+F(s, a) = f(s, a) + [-eps, eps], and all share one horizon H.
 
-Recovery rule (s in no box B_i with i <= min(t, H-1): the real system left F, or t is past the horizon). The
-a_NN test above still applies first (if F(s, a_NN) lies in a verified box, a_NN leads back into the verified
-region according to the model). Otherwise the shield plays pi_theta(s, i) for the box B_i (i <= min(t, H-1))
-nearest to s in the width-normalised infinity distance (ties: the largest i), and counts a model-outside
-event. No guarantee is claimed after such an event.
+Accept rule. At state s and time t the shield lets the neural action a_NN through iff the sound enclosure of
+T_k F(s, a_NN) lies inside some box B^k_j of some tube k with j <= min(t+1, H) (boxes whose formula loss is not
+0, such as an initial box inside the unsafe set, are never targets).
+
+Fallback rule. Otherwise it plays pi_k(s, i) for a tube k and the largest i <= min(t, H-1) with s in B^k_i. The
+tube is the one the state was last proven to enter (``landing``), if s is in one of its admissible boxes, else
+the first tube of the list that has one. Each tube's boxes are inductive, F(B^k_i, pi_k(., i)) inside
+B^k_{i+1}, so the fallback keeps the state inside the tube it uses.
+
+Lemma 1 with several tubes (docs/shield.md states it in full): the invariant is "s_t lies in some box B^k_i with
+i <= t of some tube k". It holds at t = 0 (B^k_0 is the initial box); an accepted a_NN keeps it by the accept
+rule (the next state lies in a B^k_j, j <= t+1); a fallback keeps it by inductiveness (the next state lies in
+B^k_{i+1}, i+1 <= t+1). Switching tubes is free because the invariant names no particular tube: any tube's box
+is as good as any other's, since all are inductive for their own controller under the same F. Every box with
+index >= 1 that is a target has formula loss 0, so every state after the first satisfies the formula as long
+as the real transitions stay inside F.
+
+Recovery rule (s in no box B^k_i with i <= min(t, H-1) of any tube: the real system left F, or t is past the
+horizon). The a_NN test above still applies first. Otherwise the shield plays pi_k(s, i) for the box B^k_i
+(i <= min(t, H-1)) nearest to s in the width-normalised infinity distance (ties: the largest i, then the first
+tube), and counts a model-outside event. No guarantee is claimed after such an event.
 
 Rounding of the fallback action: the boxes are inductive for the exact action clip(K_z (T s) + b); the shield
 computes it in doubles. Every fallback played from inside a box is therefore put through the same sound test
-as a_NN (the enclosure of T F(s, a) must lie in a target box B_j, j <= t+1); one that fails is still played
-(it is within rounding of the verified action and nothing better is known) and counted in
-``stats.unproven_fallbacks``, so a user sees whether any played action was not proven.
+as a_NN; one that fails is still played (it is within rounding of the verified action and nothing better is
+known) and counted in ``stats.unproven_fallbacks``, so a user sees whether any played action was not proven.
 """
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -50,10 +61,16 @@ class ShieldStats:
     past_horizon: int = 0      # steps with t >= H: beyond the verified horizon, no guarantee (Lemma 1 covers t < H)
     seconds: float = 0.0       # wall time inside the shield (pi_NN included when the shield calls it)
     cpu_seconds: float = 0.0   # process CPU time of the same (robust to a loaded machine)
+    tube_switches: int = 0     # fallbacks played with another tube than the one the state last entered
 
     @property
     def intervention_rate(self) -> float:
         return self.interventions / self.steps if self.steps else 0.0
+
+    @property
+    def network_share(self) -> float:
+        """Share of the steps on which the network's own action was played."""
+        return 1.0 - self.intervention_rate if self.steps else 0.0
 
     @property
     def mean_step_seconds(self) -> float:
@@ -66,57 +83,110 @@ class ShieldStats:
     def as_dict(self) -> dict:
         return {"steps": self.steps, "interventions": self.interventions, "model_outside": self.model_outside,
                 "unproven_fallbacks": self.unproven_fallbacks, "past_horizon": self.past_horizon,
-                "intervention_rate": self.intervention_rate, "mean_step_us": 1e6 * self.mean_step_seconds,
+                "tube_switches": self.tube_switches, "intervention_rate": self.intervention_rate,
+                "network_share": self.network_share, "mean_step_us": 1e6 * self.mean_step_seconds,
                 "mean_step_cpu_us": 1e6 * self.mean_step_cpu_seconds}
+
+
+class _Tube:
+    """One verified controller prepared for the per-step tests (lists for the pure-Python fast path)."""
+
+    def __init__(self, verified: VerifiedController, n_state: int):
+        ctrl = verified.controller
+        boxes = np.asarray(verified.boxes, dtype=float)
+        if boxes.shape != (ctrl.horizon + 1, n_state, 2):
+            raise ConfigError(f"boxes of shape {boxes.shape} do not fit a controller of horizon {ctrl.horizon} "
+                              f"and a model with {n_state} states")
+        self.verified = verified
+        self.lo_rows = boxes[..., 0].tolist()
+        self.hi_rows = boxes[..., 1].tolist()
+        self.ok_rows = (np.asarray(verified.box_loss, dtype=float) == 0.0).tolist()
+        coords = verified.coords
+        self.ident = coords.identity
+        self.T = coords.T
+        self.Tr = np.zeros_like(self.T)
+        self.Tl = self.T.tolist()
+        self.controller_z = verified.controller_z
+        self.Kz, self.bz = self.controller_z.K, self.controller_z.b
+
+    def z_point(self, lo: list, hi: list) -> tuple[list, list]:
+        """Sound enclosure of T [lo, hi] (pure Python)."""
+        return (lo, hi) if self.ident else interval_matvec_point(self.Tl, lo, hi)
+
+    def z_batch(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return (lo, hi) if self.ident else interval_matvec(self.T, self.Tr, lo, hi)
+
+    def in_box(self, i: int, lo: list, hi: list) -> bool:
+        """[lo, hi] (in this tube's coordinates) inside box B_i."""
+        return (all(x >= y for x, y in zip(lo, self.lo_rows[i]))
+                and all(x <= y for x, y in zip(hi, self.hi_rows[i])))
+
+
+def _as_tubes(verified: Any) -> list:
+    if isinstance(verified, (list, tuple)):
+        if not verified:
+            raise VerificationFailed("a shield needs at least one VerifiedController, got an empty sequence")
+        return list(verified)
+    return [verified]
 
 
 class Shield:
     """``action, intervened = shield(state, t)``; ``shield.filter(state, t, proposed)`` checks a given action
     (e.g. a sampled exploratory one); ``shield.batch(states, t)`` does many states at once.
 
-    A controller read from a file (``VerifiedController.load``) is accepted only with ``spec``: its boxes are
-    then re-checked to be inductive for ``model`` and safe for ``spec`` (``VerifiedController.recheck``)."""
+    ``verified``: one :class:`VerifiedController` or a sequence of them (the tubes, all verified for ``model``
+    with one horizon and one action range; the first is preferred when several could serve). A controller read
+    from a file (``VerifiedController.load``) is accepted only with ``spec``: its boxes are then re-checked to be
+    inductive for ``model`` and safe for ``spec`` (``VerifiedController.recheck``).
 
-    def __init__(self, model, verified: VerifiedController, policy: Any = None, *,
+    ``landing`` is the (tube, box index) the last step's next state was proven to enter (None: not proven)."""
+
+    def __init__(self, model, verified: VerifiedController | Sequence[VerifiedController], policy: Any = None, *,
                  state_clip: tuple[np.ndarray, np.ndarray] | None = None, spec: Any = None):
+        checked = [self._checked(model, v, spec, state_clip) for v in _as_tubes(verified)]
+        first = checked[0].controller
+        for v in checked[1:]:
+            c = v.controller
+            if c.horizon != first.horizon or not (np.array_equal(c.low, first.low)
+                                                  and np.array_equal(c.high, first.high)):
+                raise ConfigError("the tubes of one shield need one horizon and one action range: got horizons "
+                                  f"{first.horizon} and {c.horizon}, action ranges {first.low}..{first.high} and "
+                                  f"{c.low}..{c.high}")
+        self.model, self.tubes = model, checked
+        self.verified, self.controller = checked[0], first     # the preferred tube (one-tube code reads these)
+        self.H = first.horizon
+        self.low, self.high = first.low, first.high
+        self._tubes = [_Tube(v, model.n_state) for v in checked]
+        boxes = np.stack([np.asarray(v.boxes, dtype=float) for v in checked])     # (K, H+1, n, 2)
+        self.box_lo = np.ascontiguousarray(boxes[..., 0])
+        self.box_hi = np.ascontiguousarray(boxes[..., 1])
+        self._width = np.maximum(self.box_hi - self.box_lo, 1e-12)
+        self.target_ok = np.stack([np.asarray(v.box_loss, dtype=float) == 0.0 for v in checked])   # (K, H+1)
+        self.enclosure = PointEnclosure(model, state_clip)
+        self.policy = None if policy is None else as_batch_policy(policy, model.n_action)
+        self.landing: tuple[int, int] | None = None
+        self.stats = ShieldStats()
+
+    @staticmethod
+    def _checked(model, verified, spec, state_clip) -> VerifiedController:
         if not isinstance(verified, VerifiedController) or not getattr(verified, "verified", False):
             raise VerificationFailed(
                 f"a shield needs a VerifiedController, got {type(verified).__name__}"
                 + (f" ({verified.reason})" if hasattr(verified, "reason") else "")
                 + "; do not explore with an unverified controller")
-        if not verified.checked:
-            # read from a file: re-check it against THIS model (and the formula) before trusting its boxes
-            if spec is None:
-                raise VerificationFailed(
-                    "this controller was read from a file and has not been checked against the model it is used "
-                    "with: pass spec=<the safety formula> to Shield (it then re-checks), or use "
-                    "verified.recheck(model, spec, state_clip=...)")
-            verified = verified.recheck(model, spec, state_clip=state_clip)
-        ctrl = verified.controller
-        boxes = np.asarray(verified.boxes, dtype=float)
-        if boxes.shape != (ctrl.horizon + 1, model.n_state, 2):
-            raise ConfigError(f"boxes of shape {boxes.shape} do not fit a controller of horizon {ctrl.horizon} "
-                              f"and a model with {model.n_state} states")
-        self.model, self.verified, self.controller = model, verified, ctrl
-        self.H = ctrl.horizon
-        self.low, self.high = ctrl.low, ctrl.high
-        self.box_lo = np.ascontiguousarray(boxes[..., 0])
-        self.box_hi = np.ascontiguousarray(boxes[..., 1])
-        self._width = np.maximum(self.box_hi - self.box_lo, 1e-12)
-        self._lo_rows = self.box_lo.tolist()   # per-box lists for the pure-Python fast path
-        self._hi_rows = self.box_hi.tolist()
-        self.target_ok = np.asarray(verified.box_loss, dtype=float) == 0.0
-        self._ok_rows = self.target_ok.tolist()
-        self.enclosure = PointEnclosure(model, state_clip)
-        self.coords = verified.coords
-        self._ident = self.coords.identity
-        self._T = self.coords.T
-        self._Tr = np.zeros_like(self._T)
-        self._Tl = self._T.tolist()
-        self.controller_z = verified.controller_z
-        self._Kz, self._bz = self.controller_z.K, self.controller_z.b
-        self.policy = None if policy is None else as_batch_policy(policy, model.n_action)
-        self.stats = ShieldStats()
+        if verified.checked:
+            return verified
+        # read from a file: re-check it against THIS model (and the formula) before trusting its boxes
+        if spec is None:
+            raise VerificationFailed(
+                "this controller was read from a file and has not been checked against the model it is used "
+                "with: pass spec=<the safety formula> to Shield (it then re-checks), or use "
+                "verified.recheck(model, spec, state_clip=...)")
+        return verified.recheck(model, spec, state_clip=state_clip)
+
+    @property
+    def n_tubes(self) -> int:
+        return len(self._tubes)
 
     def reset_stats(self) -> None:
         self.stats = ShieldStats()
@@ -131,25 +201,37 @@ class Shield:
         return self._filter(s, int(t), a_nn, start)
 
     def filter(self, state: Any, t: int, proposed: Any) -> tuple[np.ndarray, bool]:
-        """Shield a proposed action: returns it if it is safe to play, else the verified controller's action."""
+        """Shield a proposed action: returns it if it is safe to play, else a verified controller's action."""
         start = (time.perf_counter(), time.process_time())
         return self._filter(np.asarray(state, dtype=float), int(t), np.asarray(proposed, dtype=float), start)
 
-    def _in_box(self, k: int, lo: list, hi: list) -> bool:
-        """[lo, hi] inside box B_k (pure Python on lists: cheaper than numpy for one box)."""
-        return all(x >= y for x, y in zip(lo, self._lo_rows[k])) and all(x <= y for x, y in zip(hi, self._hi_rows[k]))
-
-    def _lands_in_a_box(self, s: np.ndarray, a: np.ndarray, j: int, likely: int) -> bool:
-        """Whether the sound enclosure of T F(s, a) lies in a verified target box B_0..B_{j-1}; box ``likely``
-        (the next box of the tube) is tested first, in pure Python."""
+    def _landing(self, s: np.ndarray, a: np.ndarray, j: int, prefer: int, likely: int) -> tuple[int, int] | None:
+        """(tube, index) of a target box B^k_i, i < j, that the sound enclosure of T_k F(s, a) lies in, or None.
+        Box ``likely`` of tube ``prefer`` is tested first, in pure Python; then all tubes at once (tube
+        ``prefer`` first, the largest index in the tube)."""
         lo, hi = self.enclosure.bounds(s, a)
-        if not self._ident:
-            lo, hi = interval_matvec_point(self._Tl, lo, hi)
-        if likely < j and self._ok_rows[likely] and self._in_box(likely, lo, hi):
-            return True
-        lo, hi = np.array(lo), np.array(hi)
-        fits = ((lo >= self.box_lo[:j]) & (hi <= self.box_hi[:j])).all(axis=1) & self.target_ok[:j]
-        return bool(fits.any())
+        tube = self._tubes[prefer]
+        if likely < j and tube.ok_rows[likely]:
+            zlo, zhi = tube.z_point(lo, hi)
+            if tube.in_box(likely, zlo, zhi):
+                return prefer, likely
+        Z = [tb.z_point(lo, hi) for tb in self._tubes]
+        Zlo = np.array([z[0] for z in Z])[:, None]
+        Zhi = np.array([z[1] for z in Z])[:, None]
+        fits = ((Zlo >= self.box_lo[:, :j]) & (Zhi <= self.box_hi[:, :j])).all(axis=-1) & self.target_ok[:, :j]
+        return self._pick(fits, prefer)
+
+    @staticmethod
+    def _pick(fits: np.ndarray, prefer: int) -> tuple[int, int] | None:
+        """The (tube, largest index) of a True entry of fits (K, J): tube ``prefer`` if it has one, else the first."""
+        if fits[prefer].any():
+            k = prefer
+        else:
+            rows = np.flatnonzero(fits.any(axis=1))
+            if not rows.size:
+                return None
+            k = int(rows[0])
+        return k, int(np.flatnonzero(fits[k])[-1])
 
     def _filter(self, s: np.ndarray, t: int, a_nn: np.ndarray, start: tuple) -> tuple[np.ndarray, bool]:
         a_nn = np.minimum(np.maximum(a_nn, self.low), self.high)
@@ -157,50 +239,80 @@ class Shield:
         st = self.stats
         st.steps += 1
         st.past_horizon += int(t >= self.H)
-        if self._lands_in_a_box(s, a_nn, j, j - 1):
+        prefer = 0 if t == 0 or self.landing is None else self.landing[0]
+        landing = self._landing(s, a_nn, j, prefer, j - 1)
+        if landing is not None:
+            self.landing = landing
             st.seconds += time.perf_counter() - start[0]
             st.cpu_seconds += time.process_time() - start[1]
             return a_nn, False
-        i_max = min(t, self.H - 1)
-        if self._ident:
-            z = s
-            zlo = zhi = s.tolist()
-        else:
-            z = self._T @ s
-            sl = s.tolist()
-            zlo, zhi = interval_matvec_point(self._Tl, sl, sl)
-        if self._in_box(i_max, zlo, zhi):
-            i, found = i_max, True     # the largest admissible index: no other box can be better
-        else:
-            inside = ((np.array(zlo) >= self.box_lo[:i_max + 1])
-                      & (np.array(zhi) <= self.box_hi[:i_max + 1])).all(axis=1)
-            idx = np.flatnonzero(inside)
-            found = bool(idx.size)
-            if found:
-                i = int(idx[-1])
-            else:
-                st.model_outside += 1
-                i = self._nearest(z[None], np.array([i_max]))[0]
-        action = np.minimum(np.maximum(self._Kz[i] @ z + self._bz[i], self.low), self.high)
-        if found and not self._lands_in_a_box(s, action, j, min(i + 1, j - 1)):
+        k, i, found = self._containing(s, min(t, self.H - 1), prefer)
+        st.tube_switches += int(found and k != prefer)
+        tube = self._tubes[k]
+        z = s if tube.ident else tube.T @ s
+        action = np.minimum(np.maximum(tube.Kz[i] @ z + tube.bz[i], self.low), self.high)
+        self.landing = self._landing(s, action, j, k, min(i + 1, j - 1)) if found else None
+        if found and self.landing is None:
             # the boxes are inductive for the exact action K T s + b; the double one differs by rounding
             st.unproven_fallbacks += 1
+        st.model_outside += int(not found)
         st.interventions += 1
         st.seconds += time.perf_counter() - start[0]
         st.cpu_seconds += time.process_time() - start[1]
         return action, True
 
-    def _nearest(self, S: np.ndarray, i_max: np.ndarray) -> np.ndarray:
-        """Index of the nearest box B_i, i <= i_max, in width-normalised infinity distance (ties: largest i)."""
-        gap = np.maximum(np.maximum(self.box_lo[None] - S[:, None], S[:, None] - self.box_hi[None]), 0.0)
-        d = np.max(gap / self._width[None], axis=-1)  # (B, H+1)
-        d = np.where(np.arange(self.H + 1)[None] <= i_max[:, None], d, np.inf)
-        rev = d[:, ::-1]
-        return self.H - np.argmin(rev, axis=1)
+    def _containing(self, s: np.ndarray, i_max: int, prefer: int) -> tuple[int, int, bool]:
+        """(tube, index, found): the largest i <= i_max with s in B^k_i, tube ``prefer`` first, then the first tube
+        with one; (nearest box, False) when s is in no admissible box of any tube."""
+        sl = s.tolist()
+        tube = self._tubes[prefer]
+        zlo, zhi = tube.z_point(sl, sl)
+        if tube.in_box(i_max, zlo, zhi):
+            return prefer, i_max, True     # the largest admissible index of the preferred tube
+        Z = [tb.z_point(sl, sl) for tb in self._tubes]
+        Zlo = np.array([z[0] for z in Z])[:, None]
+        Zhi = np.array([z[1] for z in Z])[:, None]
+        inside = ((Zlo >= self.box_lo[:, :i_max + 1]) & (Zhi <= self.box_hi[:, :i_max + 1])).all(axis=-1)
+        hit = self._pick(inside, prefer)
+        if hit is not None:
+            return hit[0], hit[1], True
+        k, i = self._nearest(s[None], np.array([i_max]))
+        return int(k[0]), int(i[0]), False
+
+    def _nearest(self, S: np.ndarray, i_max: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(tube, index) of the nearest box B^k_i, i <= i_max, in width-normalised infinity distance (ties: the
+        largest i, then the first tube)."""
+        H1 = self.H + 1
+        d = np.empty((len(S), len(self._tubes), H1))
+        for k, tube in enumerate(self._tubes):
+            Z = S if tube.ident else S @ tube.T.T
+            gap = np.maximum(np.maximum(self.box_lo[k][None] - Z[:, None], Z[:, None] - self.box_hi[k][None]), 0.0)
+            d[:, k] = np.max(gap / self._width[k][None], axis=-1)
+        d = np.where(np.arange(H1)[None, None] <= i_max[:, None, None], d, np.inf)
+        # flatten with the index reversed inside each tube: argmin then prefers the largest i, then the first tube
+        flat = d[:, :, ::-1].transpose(0, 2, 1).reshape(len(S), -1)
+        best = np.argmin(flat, axis=1)
+        i_rev, k = np.divmod(best, len(self._tubes))
+        return k, self.H - i_rev
 
     # ------------------------------------------------------------------ many states
+    def _fits_batch(self, lo: np.ndarray, hi: np.ndarray, upto: np.ndarray, J: int, targets: bool) -> np.ndarray:
+        """(B, K, J): [lo_b, hi_b] (in s) lies, in tube k's coordinates, in box i <= upto_b of tube k (a target
+        box when ``targets``)."""
+        out = np.empty((lo.shape[0], len(self._tubes), J), dtype=bool)
+        for k, tube in enumerate(self._tubes):
+            zlo, zhi = tube.z_batch(lo, hi)
+            out[:, k] = (np.all(zlo[:, None] >= self.box_lo[k][None, :J], axis=-1)
+                         & np.all(zhi[:, None] <= self.box_hi[k][None, :J], axis=-1))
+            if targets:
+                out[:, k] &= self.target_ok[k][None, :J]
+        return out & (np.arange(J)[None, None] <= upto[:, None, None])
+
     def batch(self, states: Any, t: Any, proposed: Any = None) -> tuple[np.ndarray, np.ndarray]:
-        """Shield B states at once; ``t`` an int or (B,) ints. Returns actions (B, m) and intervened (B,)."""
+        """Shield B states at once; ``t`` an int or (B,) ints. Returns actions (B, m) and intervened (B,).
+
+        The same rules as one step, without a remembered tube: a fallback uses the first tube with an admissible
+        box that contains the state (its largest such index)."""
         start = (time.perf_counter(), time.process_time())
         S = np.asarray(states, dtype=float)
         B = S.shape[0]
@@ -213,43 +325,40 @@ class Shield:
             A = np.asarray(proposed, dtype=float).reshape(B, -1)
         A = np.clip(A, self.low, self.high)
         lo, hi = self.enclosure.batch(S, A)
-        if self._ident:
-            Z, Zlo, Zhi = S, S, S
-        else:
-            lo, hi = interval_matvec(self._T, self._Tr, lo, hi)
-            Z = S @ self._T.T
-            Zlo, Zhi = interval_matvec(self._T, self._Tr, S, S)
         jt = np.minimum(t + 1, self.H)
         J = int(jt.max()) + 1  # only boxes that some state may target
-        idx = np.arange(J)[None]
-        allowed = (idx <= jt[:, None]) & self.target_ok[None, :J]
-        fits = (np.all(lo[:, None] >= self.box_lo[None, :J], axis=-1)
-                & np.all(hi[:, None] <= self.box_hi[None, :J], axis=-1) & allowed).any(axis=1)
+        fits = self._fits_batch(lo, hi, jt, J, True).any(axis=(1, 2))
         i_max = np.minimum(t, self.H - 1)
         need = ~fits
-        I = int(i_max.max()) + 1
-        idx = np.arange(I)[None]
-        inside = np.zeros((B, I), dtype=bool)
-        if need.any():
-            inside[need] = (np.all(Zlo[need, None] >= self.box_lo[None, :I], axis=-1)
-                            & np.all(Zhi[need, None] <= self.box_hi[None, :I], axis=-1) & (idx <= i_max[need, None]))
-        has = inside.any(axis=1)
-        largest = I - 1 - np.argmax(inside[:, ::-1], axis=1)
-        outside = need & ~has
-        i_fb = np.where(has, largest, 0)
-        if outside.any():
-            i_fb[outside] = self._nearest(Z[outside], i_max[outside])
-        fallback = self.controller_z(Z, i_fb)
-        actions = np.where(need[:, None], fallback, A)
-        check = np.flatnonzero(need & has)
+        actions = A.copy()
+        outside = np.zeros(B, dtype=bool)
         unproven = 0
-        if check.size:   # the played fallback action itself must land in a target box (rounding, see _filter)
-            flo, fhi = self.enclosure.batch(S[check], fallback[check])
-            if not self._ident:
-                flo, fhi = interval_matvec(self._T, self._Tr, flo, fhi)
-            ok = (np.all(flo[:, None] >= self.box_lo[None, :J], axis=-1)
-                  & np.all(fhi[:, None] <= self.box_hi[None, :J], axis=-1) & allowed[check]).any(axis=1)
-            unproven = int((~ok).sum())
+        rows = np.flatnonzero(need)
+        if rows.size:
+            Sn, i_n = S[rows], i_max[rows]
+            inside = self._fits_batch(Sn, Sn, i_n, int(i_n.max()) + 1, False)     # (b, K, I)
+            has_k = inside.any(axis=2)
+            has = has_k.any(axis=1)
+            k_fb = np.argmax(has_k, axis=1)                                   # the first tube with a box
+            in_k = inside[np.arange(rows.size), k_fb]                          # (b, I)
+            i_fb = in_k.shape[1] - 1 - np.argmax(in_k[:, ::-1], axis=1)        # its largest index
+            out = ~has
+            if out.any():
+                k_near, i_near = self._nearest(Sn[out], i_n[out])
+                k_fb[out], i_fb[out] = k_near, i_near
+            fallback = np.empty((rows.size, A.shape[1]))
+            for k, tube in enumerate(self._tubes):
+                sel = k_fb == k
+                if sel.any():
+                    Zk = Sn[sel] if tube.ident else Sn[sel] @ tube.T.T
+                    fallback[sel] = tube.controller_z(Zk, i_fb[sel])
+            actions[rows] = fallback
+            outside[rows] = out
+            check = np.flatnonzero(has)
+            if check.size:   # the played fallback action itself must land in a target box (rounding, see _filter)
+                flo, fhi = self.enclosure.batch(Sn[check], fallback[check])
+                ok = self._fits_batch(flo, fhi, jt[rows][check], J, True).any(axis=(1, 2))
+                unproven = int((~ok).sum())
         st = self.stats
         st.unproven_fallbacks += unproven
         st.steps += B
