@@ -11,6 +11,7 @@ from velm.control.distill import DistillConfig
 from velm.errors import ConfigError
 from velm.model.config import LearnConfig
 from velm.reach.options import MAX_ORDER
+from velm.shield.config import ShieldConfig
 from velm.train import methods
 
 __all__ = ["SACConfig", "CardOverrides", "TrainConfig", "preset", "apply_overrides", "resolve_run_card", "PRESETS"]
@@ -99,6 +100,7 @@ class TrainConfig:
     distill: DistillConfig = field(default_factory=DistillConfig)
     model: LearnConfig = field(default_factory=LearnConfig)
     card: CardOverrides = field(default_factory=CardOverrides)
+    shield: ShieldConfig = field(default_factory=ShieldConfig)
     torch_threads: int = 1
     tensorboard: str = ""                #: a directory: SB3 + safety scalars logged under DIR/<run name> ("" = off)
     #: the environment of a problem card as a SPEC (module:function, file.py:function or a Gymnasium id); ""

@@ -4,7 +4,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -138,13 +138,16 @@ def _closest_approach(points: np.ndarray, unsafe_pts: np.ndarray | None) -> floa
 
 
 def plot_boxes(card, boxes: np.ndarray, trajectories: list[np.ndarray], interventions: list[np.ndarray],
-               out: Path, title: str, T: np.ndarray | None = None) -> Path:
+               out: Path, title: str, T: np.ndarray | None = None,
+               more_tubes: Sequence[tuple[np.ndarray, np.ndarray | None]] = ()) -> Path:
     """The verified sets projected on two state variables, shielded real trajectories, intervention points and
     the safe set's boundary: on the left a view wide enough to show the nearest unsafe region (with the
     closest approach of the trajectories to it), on the right the detail of the sets.
 
     The shield's sets are {s : T s in B_i} for boxes B_i in coordinates z = T s (T = identity when the
     distillation kept the original coordinates); they are drawn as the projections of those parallelotopes.
+    ``more_tubes`` are the shield's other tubes, (boxes, T) each: the plot shows the union of all tubes' sets.
+    A trajectory's steps without a marker are the network's own actions; a marker is an intervention.
     When the formula involves more than the two plotted variables, the unsafe region drawn is the slice
     with the other state variables at the centre of the first set."""
     plt = _mpl()
@@ -155,6 +158,9 @@ def plot_boxes(card, boxes: np.ndarray, trajectories: list[np.ndarray], interven
     spec = card.spec_obj()
     boxes = np.asarray(boxes, dtype=float)
     polys = _set_polygons(boxes, T, i, j)
+    for more_boxes, more_T in more_tubes:
+        polys += _set_polygons(np.asarray(more_boxes, dtype=float), more_T, i, j)
+    n_tubes = 1 + len(more_tubes)
     s_centre = np.mean(np.asarray(polys[0]), axis=0) if polys else np.zeros(2)
     B0 = boxes[0]
     z0 = B0.mean(axis=1)
@@ -203,9 +209,10 @@ def plot_boxes(card, boxes: np.ndarray, trajectories: list[np.ndarray], interven
     any_iv = any(np.any(np.asarray(iv, dtype=bool)) for iv in interventions)
     n_iv = int(sum(int(np.sum(np.asarray(iv, dtype=bool))) for iv in interventions))
     n_steps = int(sum(len(np.asarray(iv)) for iv in interventions))
-    handles = [Patch(fc="#9ee09e", alpha=0.6, label="verified sets (inductive)"),
+    sets_label = "verified sets (inductive)" if n_tubes == 1 else f"verified sets: union of {n_tubes} tubes"
+    handles = [Patch(fc="#9ee09e", alpha=0.6, label=sets_label),
                Patch(fc="none", ec="#2e7d32", label="initial set"),
-               Line2D([], [], color="#1f77b4", lw=0.9, label="shielded real episodes")]
+               Line2D([], [], color="#1f77b4", lw=0.9, label="shielded real episodes (network's actions)")]
     if any_iv:
         handles.append(Line2D([], [], ls="none", marker="o", ms=4, color="#ffb000", mec="#8a6100",
                               label=f"shield interventions ({n_iv} of {n_steps} steps)"))
@@ -224,17 +231,33 @@ def plot_boxes(card, boxes: np.ndarray, trajectories: list[np.ndarray], interven
     return out
 
 
-def _epoch_files(path: Path) -> list[tuple[int, Path, Path]]:
-    """(epoch, controller file, trajectory file) for every epoch that has both."""
+def _tube_files(path: Path, e: int) -> list[Path]:
+    """The controller files of the tubes epoch ``e`` explored with (``controllers/tubes_epoch_<e>.json``; a run
+    without that file: the epoch's own controller), those that exist, the epoch's own first."""
+    import json
+
+    listing = path / "controllers" / f"tubes_epoch_{e}.json"
+    epochs = [e]
+    if listing.is_file():
+        try:
+            epochs = [int(k) for k in json.loads(listing.read_text())["epochs"]]
+        except (ValueError, KeyError, TypeError):
+            epochs = [e]
+    files = [path / "controllers" / f"epoch_{k}.json" for k in epochs]
+    return [f for f in files if f.is_file()]
+
+
+def _epoch_files(path: Path) -> list[tuple[int, list[Path], Path]]:
+    """(epoch, controller files of its tubes, trajectory file) for every epoch that has both."""
     out = []
     for traj in sorted((path / "trajectories").glob("epoch_*.npz")):
         try:
             e = int(traj.stem.split("_", 1)[1])
         except ValueError:
             continue
-        ctl = path / "controllers" / f"epoch_{e}.json"
-        if ctl.is_file():
-            out.append((e, ctl, traj))
+        ctls = _tube_files(path, e)
+        if ctls:
+            out.append((e, ctls, traj))
     return sorted(out)
 
 
@@ -247,17 +270,22 @@ def plot_epoch(path: Path, card, epoch: int, out: Path | None = None) -> Path:
     if epoch not in files:
         raise ConfigError(f"{path}: no verified controller with shielded trajectories for epoch {epoch}; "
                           f"epochs with both: {sorted(files) or 'none'}")
-    ctl_file, traj_file = files[epoch]
-    verified = VerifiedController.load(ctl_file)
+    ctl_files, traj_file = files[epoch]
+    tubes = []
+    for f in ctl_files:
+        verified = VerifiedController.load(f)
+        coords = verified.coords
+        T = None if coords is None or getattr(coords, "identity", True) else np.asarray(coords.T, dtype=float)
+        tubes.append((np.asarray(verified.boxes), T))
     with np.load(traj_file) as z:
         trajs = [z[k] for k in sorted(z.files) if k.startswith("states_")]
         ivs = [z[k] for k in sorted(z.files) if k.startswith("intervened_")]
-    coords = verified.coords
-    T = None if coords is None or getattr(coords, "identity", True) else np.asarray(coords.T, dtype=float)
     out = out or path / "plots" / f"boxes_epoch_{epoch}.png"
     out.parent.mkdir(parents=True, exist_ok=True)
-    return plot_boxes(card, np.asarray(verified.boxes), trajs, ivs, out,
-                      f"{card.name}, epoch {epoch}: verified sets and shielded real episodes", T=T)
+    what = "verified sets" if len(tubes) == 1 else f"union of {len(tubes)} verified tubes"
+    return plot_boxes(card, tubes[0][0], trajs, ivs, out,
+                      f"{card.name}, epoch {epoch}: {what} and shielded real episodes", T=tubes[0][1],
+                      more_tubes=tubes[1:])
 
 
 def plot_run_dir(path: str | Path, epoch: int | None = None) -> list[Path]:

@@ -8,9 +8,16 @@ Epoch 0 plays ``random_episodes`` real episodes with uniform random actions (cou
 3. *shield*: distil the policy into a time-varying linear controller and verify it on the model (Algorithm 3);
    a failed verification is logged, SAC trains another half epoch and the Taylor order is raised by one, up to
    ``verify_retries`` times;
-4. *explore*: ``episodes_per_epoch`` real episodes through the shield built on the verified controller
-   (Algorithm 2). Without a controller verified on the current model the epoch explores nothing: after epoch 0
-   the real environment is only driven through a shield verified on the current model.
+4. *explore*: ``episodes_per_epoch`` real episodes through the shield built on the verified tubes (Algorithm 2
+   with several tubes, :mod:`velm.shield.shield`): this epoch's controller and up to ``shield.max_tubes - 1``
+   controllers of earlier epochs. Without a tube valid for the current model the epoch explores nothing: after
+   epoch 0 the real environment is only driven through a shield verified on the current model.
+
+Tubes follow the model: when a new model is learned, every kept tube is re-checked against it in one batched
+call (:func:`velm.shield.tubes.recheck_tubes`) and the ones no longer inductive are dropped (event
+``tube_dropped``). The epochs whose controllers are in the shield are kept in the checkpoint (``tube_epochs``,
+files ``controllers/epoch_<e>.json``), and ``controllers/tubes_epoch_<e>.json`` names the tubes each epoch
+explored with (the plots draw their union).
 """
 
 from __future__ import annotations
@@ -41,6 +48,7 @@ class VelmState:
     model_index: int = -1               # models/model_<k>.json of the current model (-1: none yet)
     fitted_on: int = 0                  # transitions the current model was learned from
     verified_on_model: int = -1         # model index of the last verified controller (-1: none)
+    tube_epochs: list = field(default_factory=list)   # epochs whose controllers are the shield's tubes, newest first
     order: int = ReachOptions.order     # Taylor-model order the next verification starts with
     # an epoch whose shielded episodes are under way: committed once its controller is chosen and after each
     # episode, so that a resumed run continues with the next episode (no finished episode lost or repeated)
@@ -60,6 +68,7 @@ class Velm(Method):
         super().__init__(ctx)
         self.model: Any = None          # the current SymbolicModel
         self.verified: Any = None       # the controller verified on it (None: none yet, or the model changed)
+        self.tubes: list = []           # the shield's tubes, all valid for self.model, newest first
 
     def initial_state(self) -> VelmState:
         return VelmState(order=self.ctx.cfg.distill.reach.order)
@@ -85,10 +94,12 @@ class Velm(Method):
                 return
             self.start_exploring(row)
         row = dict(st.epoch_row)
-        if self.verified is not None:
+        if self.tubes:
             self.shielded_episodes()
+            stats = ShieldStats(**st.shield_stats)
+            row["network_share"] = stats.network_share
             if row["verification"] == Verification.VERIFIED:
-                row["note"] = f"intervention rate {ShieldStats(**st.shield_stats).intervention_rate:.3f}"
+                row["note"] = f"intervention rate {stats.intervention_rate:.3f}"
         else:   # resumed, and the saved controller failed its re-check (see restore): explore no further
             row["note"] = "exploration stopped on resume: the saved controller failed its re-check"
         self.end_epoch(row)
@@ -101,6 +112,7 @@ class Velm(Method):
         model_s, relearned = self.learn_model()
         if relearned:
             self.verified = None  # a controller is verified for one model only
+            self.recheck_tubes("model_learned")
         # 2. network
         ctx.progress({"kind": "phase", "epoch": epoch, "phase": "network"})
         network_s = train_on_model(ctx, self.model, cfg.sac.steps_per_epoch)
@@ -132,19 +144,48 @@ class Velm(Method):
             text = json.dumps(result.to_dict())
             ctx.rd.write_text(f"controllers/epoch_{epoch}.json", text)
             ctx.rd.write_text("controllers/latest.json", text)
+            self.add_tube(result, epoch)
             row.update({"verification": Verification.VERIFIED, "verify_iterations": result.iterations,
                         "reach_calls": result.reach_calls, "imitation_loss": result.imitation_loss})
-        elif self.verified is not None and st.verified_on_model == st.model_index:
-            # the model did not change since the last verified controller: its inductive boxes still hold
+        elif self.tubes:
+            # every kept tube is inductive for the current model (re-checked whenever the model changed)
             row.update({"verification": Verification.REUSED, "verify_iterations": "", "note": result.reason[:200]})
         else:
             row.update({"verification": Verification.NO_EXPLORATION, "note": result.reason[:200]})
             ctx.rd.event("no_exploration", epoch=epoch, reason=result.reason)
+        row["tubes"] = len(self.tubes)
         return row
+
+    # ------------------------------------------------------------------ the tubes
+    def add_tube(self, verified, epoch: int) -> None:
+        """This epoch's controller becomes the first tube; the oldest beyond ``shield.max_tubes`` are dropped."""
+        st, cap = self.state, self.ctx.cfg.shield.max_tubes
+        self.tubes = [verified, *self.tubes][:cap]
+        st.tube_epochs = [epoch, *st.tube_epochs][:cap]
+
+    def recheck_tubes(self, why: str) -> None:
+        """Re-check every tube against ``self.model`` (one batched call) and drop those no longer valid."""
+        from velm.shield.tubes import recheck_tubes
+
+        ctx, st = self.ctx, self.state
+        if not self.tubes:
+            return
+        res = recheck_tubes(self.tubes, self.model, ctx.card.spec_obj(), state_clip=self._state_clip())
+        for k, reason in res.dropped:
+            ctx.rd.event("tube_dropped", epoch=ctx.state.epoch, tube_epoch=st.tube_epochs[k], why=why,
+                         reason=reason)
+        ctx.rd.event("tubes_rechecked", epoch=ctx.state.epoch, why=why, kept=[st.tube_epochs[k] for k in
+                                                                           res.kept_index],
+                     dropped=[st.tube_epochs[k] for k, _ in res.dropped], reach_calls=res.reach_calls)
+        self.tubes = res.kept
+        st.tube_epochs = [st.tube_epochs[k] for k in res.kept_index]
 
     def start_exploring(self, row: dict) -> None:
         """Commit the epoch's steps 1-3: its row so far and the shielded episodes it will play."""
         ctx, st = self.ctx, self.state
+        if self.tubes:   # which tubes this epoch explores with (the plots draw their union)
+            ctx.rd.write_text(f"controllers/tubes_epoch_{ctx.state.epoch}.json",
+                              json.dumps({"epochs": list(st.tube_epochs)}))
         st.exploring, st.epoch_row, st.shield_stats = True, row, {}
         st.explore_from = ctx.state.episodes_done
         st.explore_to = st.explore_from + min(ctx.cfg.episodes_per_epoch, ctx.budget_left)
@@ -200,13 +241,13 @@ class Velm(Method):
         return approximate_card(ctx.card, self.model, ctx.agent, config=config)
 
     def shielded_episodes(self) -> None:
-        """Step 4: real episodes through the shield built on ``self.verified``, from the next one not yet played
+        """Step 4: real episodes through the shield built on ``self.tubes``, from the next one not yet played
         to ``explore_to``; each episode, its trajectory (for the plots) and the shield's counters are committed."""
         from velm.shield import Shield
         from velm.shield.wrapper import ShieldedEnv
 
         ctx, cfg, st = self.ctx, self.ctx.cfg, self.state
-        shield = Shield(self.model, self.verified, ctx.agent, state_clip=self._state_clip())
+        shield = Shield(self.model, self.tubes, ctx.agent, state_clip=self._state_clip())
         if st.shield_stats:
             shield.stats = ShieldStats(**st.shield_stats)
         env = ShieldedEnv(ctx.env, shield)
@@ -265,6 +306,11 @@ class Velm(Method):
             except VerificationFailed as exc:
                 ctx.rd.event("controller_recheck_failed", path="controllers/latest.json", reason=str(exc))
                 st.verified_on_model = -1
+        if self.model is not None and st.tube_epochs:
+            # the tubes come back from their files unchecked: one batched re-check against the current model
+            self.tubes = [VerifiedController.load(ctx.rd.path / "controllers" / f"epoch_{e}.json")
+                          for e in st.tube_epochs]
+            self.recheck_tubes("resume")
 
 
 def _save_npz(path, arrays: dict) -> None:
