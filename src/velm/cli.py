@@ -315,12 +315,13 @@ def bench_shield_cmd(
     benchmarks: list[str] = typer.Argument(None, help="Benchmark names (default: all ten)."),
     episodes: int = typer.Option(100, help="Shielded real episodes per benchmark."),
     seed: int = typer.Option(0),
+    tubes: int = typer.Option(3, help="Tubes of the several-tubes columns (1: leave them out)."),
 ) -> None:
     """Distillation and shield: seconds to distil+verify, reach calls, intervention rate, unsafe steps, µs/step."""
     from velm.bench.shield import bench_shield, format_table
 
     try:
-        rows = bench_shield(benchmarks or None, episodes, seed)
+        rows = bench_shield(benchmarks or None, episodes, seed, tubes=tubes)
     except VelmError as exc:
         _fail(exc)
     console.print(format_table(rows), markup=False)

@@ -8,6 +8,12 @@ toward 2.5, perturbed the same way). Aggressive LQR gains (r = 0.1) on cartpole 
 flowpipe verifies but whose box-shaped inductive sets blow up, so the shield could not use it. The model is
 learned by ``velm.model.learn`` (sparse backend) from 4 random real episodes, as the paper's artifact does
 before its first shield.
+
+The several-tubes columns shield the same episodes with more tubes on the same model: the controller above
+first, then ``tubes - 1`` more distilled from the heuristic policy with other perturbation seeds and a 15 %
+perturbation, those that verify. Their µs/step
+columns are the per-step cost with every tube, for the heuristic pi_NN and for a uniformly random one (the
+random one reaches the full search over all tubes on most steps).
 """
 
 from __future__ import annotations
@@ -144,11 +150,25 @@ def shielded_episodes(card, shield, episodes: int, seed: int = 0) -> dict:
     return {"unsafe_steps": unsafe, "mean_return": float(np.mean(returns))}
 
 
-def bench_shield(names: Sequence[str] | None = None, episodes: int = 100, seed: int = 0,
+def extra_tubes(card, model, count: int, seed: int = 0, **distill_overrides) -> list:
+    """Up to ``count`` more controllers verified on ``model`` (see the module docstring), those that verify."""
+    from velm.control.distill import approximate_card
+
+    out = []
+    for k in range(count):
+        pi = heuristic_policy(card, model, perturbation=0.15, seed=seed + 1 + k)
+        res = approximate_card(card, model, pi, seed=seed, **distill_overrides)
+        if res.verified:
+            out.append(res)
+    return out
+
+
+def bench_shield(names: Sequence[str] | None = None, episodes: int = 100, seed: int = 0, tubes: int = 3,
                  **distill_overrides) -> list[dict]:
     """One row per benchmark: distil+verify seconds, reach calls, iterations, imitation loss, intervention rate
     and unsafe steps over real shielded episodes, shield microseconds per step (pi_NN excluded), and the
-    intervention rate / unsafe steps when the same sets shield a uniformly random pi_NN."""
+    intervention rate / unsafe steps when the same sets shield a uniformly random pi_NN; with ``tubes`` > 1
+    the same for a shield holding several tubes (see the module docstring)."""
     import velm.benchmarks as vb
     from velm.control.distill import approximate_card
     from velm.bench.cases import benchmark_case
@@ -188,14 +208,35 @@ def bench_shield(names: Sequence[str] | None = None, episodes: int = 100, seed: 
                        unproven_fallbacks=st.unproven_fallbacks + rnd.stats.unproven_fallbacks,
                        shield_us=1e6 * st.mean_step_seconds, shield_cpu_us=1e6 * st.mean_step_cpu_seconds,
                        mean_return=ep["mean_return"])
+            row.update(_several_tubes(card, model, res, pi, clip, episodes, seed, tubes, distill_overrides))
         else:
             row.update(random_intervention_rate=np.nan, random_unsafe_steps=-1, random_model_outside=-1)
             row.update(imitation=np.nan, intervention_rate=np.nan, unsafe_steps=-1, model_outside=-1,
                        unproven_fallbacks=-1,
-                       shield_us=np.nan, shield_cpu_us=np.nan, mean_return=np.nan, reason=res.reason)
+                       shield_us=np.nan, shield_cpu_us=np.nan, mean_return=np.nan, reason=res.reason, tubes=0)
         log.info("%s", row)
         rows.append(row)
     return rows
+
+
+def _several_tubes(card, model, first, pi, clip, episodes: int, seed: int, tubes: int, overrides: dict) -> dict:
+    """The several-tubes columns of one row (NaN with ``tubes`` <= 1)."""
+    from velm.shield.shield import Shield
+
+    if tubes <= 1:
+        return {"tubes": 1, "tubes_intervention_rate": np.nan, "tubes_unsafe_steps": -1,
+                "tubes_shield_us": np.nan, "tubes_random_us": np.nan}
+    all_tubes = [first, *extra_tubes(card, model, tubes - 1, seed, **overrides)]
+    shield = Shield(model, all_tubes, pi, state_clip=clip)
+    ep = shielded_episodes(card, shield, episodes, seed=seed + 1000)
+    rnd = Shield(model, all_tubes, adversarial_policy(card, "random", seed=seed), state_clip=clip)
+    ep_r = shielded_episodes(card, rnd, episodes, seed=seed + 2000)
+    st = shield.stats
+    return {"tubes": len(all_tubes), "tubes_intervention_rate": st.intervention_rate,
+            "tubes_unsafe_steps": ep["unsafe_steps"] + ep_r["unsafe_steps"],
+            "tubes_shield_us": 1e6 * st.mean_step_seconds, "tubes_random_us": 1e6 * rnd.stats.mean_step_seconds,
+            "tubes_unproven": st.unproven_fallbacks + rnd.stats.unproven_fallbacks,
+            "tubes_model_outside": st.model_outside + rnd.stats.model_outside}
 
 
 COLUMNS = [("benchmark", "benchmark", "{}"), ("verified", "verified", "{}"),
@@ -209,7 +250,11 @@ COLUMNS = [("benchmark", "benchmark", "{}"), ("verified", "verified", "{}"),
            ("shield_cpu_us", "shield µs/step (CPU)", "{:.0f}"),
            ("random_intervention_rate", "random π_NN: intervention rate", "{:.3f}"),
            ("random_unsafe_steps", "random π_NN: unsafe steps", "{}"),
-           ("random_model_outside", "random π_NN: outside-model events", "{}")]
+           ("random_model_outside", "random π_NN: outside-model events", "{}"),
+           ("tubes", "tubes", "{}"), ("tubes_intervention_rate", "all tubes: intervention rate", "{:.3f}"),
+           ("tubes_unsafe_steps", "all tubes: unsafe steps (both π_NN)", "{}"),
+           ("tubes_shield_us", "all tubes: shield µs/step (wall)", "{:.0f}"),
+           ("tubes_random_us", "all tubes, random π_NN: shield µs/step (wall)", "{:.0f}")]
 
 
 def format_table(rows: list[dict]) -> str:
