@@ -29,7 +29,8 @@ def test_resume_keeps_the_tubes(tmp_path, monkeypatch):
     if not state["exploring"] or state["epoch"] != 2:
         pytest.skip("epoch 2 explored nothing with this seed: nothing to resume with tubes")
     tubes = state["tube_epochs"]
-    assert tubes and all((run_dir / "controllers" / f"epoch_{e}.json").is_file() for e in tubes)
+    assert tubes == [2, 1]       # this seed verifies both epochs on one model: two tubes, the newest first
+    assert all((run_dir / "controllers" / f"epoch_{e}.json").is_file() for e in tubes)
     assert json.loads((run_dir / "controllers" / "tubes_epoch_2.json").read_text())["epochs"] == tubes
     result = train(resume=run_dir, plots=False)
     rechecks = [e for e in _events(run_dir) if e["event"] == "tubes_rechecked" and e["why"] == "resume"]
