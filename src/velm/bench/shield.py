@@ -225,7 +225,8 @@ def _several_tubes(card, model, first, pi, clip, episodes: int, seed: int, tubes
 
     if tubes <= 1:
         return {"tubes": 1, "tubes_intervention_rate": np.nan, "tubes_unsafe_steps": -1,
-                "tubes_shield_us": np.nan, "tubes_random_us": np.nan}
+                "tubes_shield_us": np.nan, "tubes_shield_cpu_us": np.nan, "tubes_random_us": np.nan,
+                "tubes_random_cpu_us": np.nan}
     all_tubes = [first, *extra_tubes(card, model, tubes - 1, seed, **overrides)]
     shield = Shield(model, all_tubes, pi, state_clip=clip)
     ep = shielded_episodes(card, shield, episodes, seed=seed + 1000)
@@ -234,7 +235,9 @@ def _several_tubes(card, model, first, pi, clip, episodes: int, seed: int, tubes
     st = shield.stats
     return {"tubes": len(all_tubes), "tubes_intervention_rate": st.intervention_rate,
             "tubes_unsafe_steps": ep["unsafe_steps"] + ep_r["unsafe_steps"],
-            "tubes_shield_us": 1e6 * st.mean_step_seconds, "tubes_random_us": 1e6 * rnd.stats.mean_step_seconds,
+            "tubes_shield_us": 1e6 * st.mean_step_seconds, "tubes_shield_cpu_us": 1e6 * st.mean_step_cpu_seconds,
+            "tubes_random_us": 1e6 * rnd.stats.mean_step_seconds,
+            "tubes_random_cpu_us": 1e6 * rnd.stats.mean_step_cpu_seconds,
             "tubes_unproven": st.unproven_fallbacks + rnd.stats.unproven_fallbacks,
             "tubes_model_outside": st.model_outside + rnd.stats.model_outside}
 
@@ -254,7 +257,9 @@ COLUMNS = [("benchmark", "benchmark", "{}"), ("verified", "verified", "{}"),
            ("tubes", "tubes", "{}"), ("tubes_intervention_rate", "all tubes: intervention rate", "{:.3f}"),
            ("tubes_unsafe_steps", "all tubes: unsafe steps (both π_NN)", "{}"),
            ("tubes_shield_us", "all tubes: shield µs/step (wall)", "{:.0f}"),
-           ("tubes_random_us", "all tubes, random π_NN: shield µs/step (wall)", "{:.0f}")]
+           ("tubes_shield_cpu_us", "all tubes: shield µs/step (CPU)", "{:.0f}"),
+           ("tubes_random_us", "all tubes, random π_NN: shield µs/step (wall)", "{:.0f}"),
+           ("tubes_random_cpu_us", "all tubes, random π_NN: shield µs/step (CPU)", "{:.0f}")]
 
 
 def format_table(rows: list[dict]) -> str:

@@ -100,6 +100,9 @@ class _Tube:
         self.verified = verified
         self.lo_rows = boxes[..., 0].tolist()
         self.hi_rows = boxes[..., 1].tolist()
+        # hull_*[j]: the bounding box of B_0..B_j (a set outside it is in none of them: a cheap rejection)
+        self.hull_lo = np.minimum.accumulate(boxes[..., 0], axis=0).tolist()
+        self.hull_hi = np.maximum.accumulate(boxes[..., 1], axis=0).tolist()
         self.ok_rows = (np.asarray(verified.box_loss, dtype=float) == 0.0).tolist()
         coords = verified.coords
         self.ident = coords.identity
@@ -115,6 +118,11 @@ class _Tube:
 
     def z_batch(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return (lo, hi) if self.ident else interval_matvec(self.T, self.Tr, lo, hi)
+
+    def in_hull(self, j: int, lo: list, hi: list) -> bool:
+        """[lo, hi] inside the bounding box of B_0..B_j (necessary for being inside one of them)."""
+        return (all(x >= y for x, y in zip(lo, self.hull_lo[j]))
+                and all(x <= y for x, y in zip(hi, self.hull_hi[j])))
 
     def in_box(self, i: int, lo: list, hi: list) -> bool:
         """[lo, hi] (in this tube's coordinates) inside box B_i."""
@@ -161,6 +169,8 @@ class Shield:
         self.box_lo = np.ascontiguousarray(boxes[..., 0])
         self.box_hi = np.ascontiguousarray(boxes[..., 1])
         self._width = np.maximum(self.box_hi - self.box_lo, 1e-12)
+        # [-lo, hi] against [-B_lo, B_hi]: one comparison tests both sides (negation is exact)
+        self._neg_lo_hi = np.ascontiguousarray(np.concatenate([-self.box_lo, self.box_hi], axis=-1))
         self.target_ok = np.stack([np.asarray(v.box_loss, dtype=float) == 0.0 for v in checked])   # (K, H+1)
         self.enclosure = PointEnclosure(model, state_clip)
         self.policy = None if policy is None else as_batch_policy(policy, model.n_action)
@@ -215,23 +225,49 @@ class Shield:
             zlo, zhi = tube.z_point(lo, hi)
             if tube.in_box(likely, zlo, zhi):
                 return prefer, likely
-        Z = [tb.z_point(lo, hi) for tb in self._tubes]
-        Zlo = np.array([z[0] for z in Z])[:, None]
-        Zhi = np.array([z[1] for z in Z])[:, None]
-        fits = ((Zlo >= self.box_lo[:, :j]) & (Zhi <= self.box_hi[:, :j])).all(axis=-1) & self.target_ok[:, :j]
-        return self._pick(fits, prefer)
+        return self._search(lo, hi, j, prefer, True)
+
+    def _search(self, lo: list, hi: list, j: int, prefer: int, targets: bool) -> tuple[int, int] | None:
+        """(tube, index) of a box B^k_i, i < j (a target box when ``targets``), that contains the enclosure of
+        T_k [lo, hi]: tube ``prefer`` if it has one, else the first; the largest index in the tube. Tubes whose
+        hull of B_0..B_{j-1} does not contain the set are skipped without numpy."""
+        own = None
+        rows, tubes = [], []
+        for k, tb in enumerate(self._tubes):
+            if tb.ident:
+                zlo, zhi = lo, hi
+            else:
+                zlo, zhi = interval_matvec_point(tb.Tl, lo, hi)
+            if not tb.in_hull(j - 1, zlo, zhi):
+                continue
+            if tb.ident:
+                if own is None:
+                    own = [-x for x in lo] + hi
+                rows.append(own)
+            else:
+                rows.append([-x for x in zlo] + zhi)
+            tubes.append(k)
+        if not tubes:
+            return None
+        idx = np.array(tubes)
+        fits = (np.array(rows)[:, None] <= self._neg_lo_hi[idx, :j]).all(axis=-1)
+        if targets:
+            fits &= self.target_ok[idx, :j]
+        hit = self._pick(fits, tubes.index(prefer) if prefer in tubes else 0)
+        return None if hit is None else (tubes[hit[0]], hit[1])
 
     @staticmethod
     def _pick(fits: np.ndarray, prefer: int) -> tuple[int, int] | None:
         """The (tube, largest index) of a True entry of fits (K, J): tube ``prefer`` if it has one, else the first."""
-        if fits[prefer].any():
+        has = fits.any(axis=1)
+        if has[prefer]:
             k = prefer
+        elif has.any():
+            k = int(has.argmax())
         else:
-            rows = np.flatnonzero(fits.any(axis=1))
-            if not rows.size:
-                return None
-            k = int(rows[0])
-        return k, int(np.flatnonzero(fits[k])[-1])
+            return None
+        row = fits[k]
+        return k, len(row) - 1 - int(row[::-1].argmax())
 
     def _filter(self, s: np.ndarray, t: int, a_nn: np.ndarray, start: tuple) -> tuple[np.ndarray, bool]:
         a_nn = np.minimum(np.maximum(a_nn, self.low), self.high)
@@ -269,11 +305,7 @@ class Shield:
         zlo, zhi = tube.z_point(sl, sl)
         if tube.in_box(i_max, zlo, zhi):
             return prefer, i_max, True     # the largest admissible index of the preferred tube
-        Z = [tb.z_point(sl, sl) for tb in self._tubes]
-        Zlo = np.array([z[0] for z in Z])[:, None]
-        Zhi = np.array([z[1] for z in Z])[:, None]
-        inside = ((Zlo >= self.box_lo[:, :i_max + 1]) & (Zhi <= self.box_hi[:, :i_max + 1])).all(axis=-1)
-        hit = self._pick(inside, prefer)
+        hit = self._search(sl, sl, i_max + 1, prefer, False)
         if hit is not None:
             return hit[0], hit[1], True
         k, i = self._nearest(s[None], np.array([i_max]))
