@@ -221,21 +221,27 @@ class Shield:
         ``prefer`` first, the largest index in the tube)."""
         lo, hi = self.enclosure.bounds(s, a)
         tube = self._tubes[prefer]
+        known = None
         if likely < j and tube.ok_rows[likely]:
             zlo, zhi = tube.z_point(lo, hi)
             if tube.in_box(likely, zlo, zhi):
                 return prefer, likely
-        return self._search(lo, hi, j, prefer, True)
+            known = (zlo, zhi)
+        return self._search(lo, hi, j, prefer, True, known)
 
-    def _search(self, lo: list, hi: list, j: int, prefer: int, targets: bool) -> tuple[int, int] | None:
+    def _search(self, lo: list, hi: list, j: int, prefer: int, targets: bool,
+                known: tuple[list, list] | None = None) -> tuple[int, int] | None:
         """(tube, index) of a box B^k_i, i < j (a target box when ``targets``), that contains the enclosure of
         T_k [lo, hi]: tube ``prefer`` if it has one, else the first; the largest index in the tube. Tubes whose
-        hull of B_0..B_{j-1} does not contain the set are skipped without numpy."""
+        hull of B_0..B_{j-1} does not contain the set are skipped without numpy. ``known``: the enclosure in
+        tube ``prefer``'s coordinates, when already computed."""
         own = None
         rows, tubes = [], []
         for k, tb in enumerate(self._tubes):
             if tb.ident:
                 zlo, zhi = lo, hi
+            elif k == prefer and known is not None:
+                zlo, zhi = known
             else:
                 zlo, zhi = interval_matvec_point(tb.Tl, lo, hi)
             if not tb.in_hull(j - 1, zlo, zhi):
@@ -305,7 +311,7 @@ class Shield:
         zlo, zhi = tube.z_point(sl, sl)
         if tube.in_box(i_max, zlo, zhi):
             return prefer, i_max, True     # the largest admissible index of the preferred tube
-        hit = self._search(sl, sl, i_max + 1, prefer, False)
+        hit = self._search(sl, sl, i_max + 1, prefer, False, (zlo, zhi))
         if hit is not None:
             return hit[0], hit[1], True
         k, i = self._nearest(s[None], np.array([i_max]))
