@@ -13,6 +13,7 @@ from velm.errors import ConfigError
 from velm.mbppo.config import MBPPOConfig
 from velm.model.config import LearnConfig
 from velm.reach.options import MAX_ORDER
+from velm.shield.config import ShieldConfig
 from velm.spice.config import SpiceConfig
 from velm.train import methods
 
@@ -114,6 +115,7 @@ class TrainConfig:
     distill: DistillConfig = field(default_factory=DistillConfig)
     model: LearnConfig = field(default_factory=LearnConfig)
     card: CardOverrides = field(default_factory=CardOverrides)
+    shield: ShieldConfig = field(default_factory=ShieldConfig)    #: the verified tubes the shield keeps
     mbppo_lag: MBPPOConfig = field(default_factory=MBPPOConfig)   #: the MBPPO-Lagrangian baseline's settings
     spice: SpiceConfig = field(default_factory=SpiceConfig)     #: the SPICE baseline's settings (--method spice)
     torch_threads: int = 1
