@@ -25,7 +25,7 @@ from velm.train import manifest, train
 TINY = {
     "card.horizon": 100, "real_episodes": 7, "episodes_per_epoch": 3, "max_epochs": 3, "verify_retries": 1,
     "sac.steps_per_epoch": 400, "sac.eval_every": 200, "sac.learning_starts": 100, "sac.eval_episodes": 1,
-    "sac.batch_size": 64, "sac.net_arch": "32,32", "distill.max_iters": 15, "distill.max_seconds": 20,
+    "sac.batch_size": 64, "sac.net_arch": "32,32", "distill.max_iters": 15,
     "distill.rollouts": 20,
 }
 

@@ -31,7 +31,6 @@ TINY = {
     "sac.batch_size": 64,
     "sac.net_arch": "32,32",
     "distill.max_iters": 15,
-    "distill.max_seconds": 20,
     "distill.rollouts": 20,
 }
 
