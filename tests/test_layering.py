@@ -22,6 +22,7 @@ import velm
 LAYERS: list[tuple[str, ...]] = [
     ("errors",),
     ("rounding", "datafile", "configtree"),
+    ("certificate",),  # the checker is independent of the verifier: it imports velm.errors only
     ("expr", "interval"),
     ("spec",),
     ("reach",),
@@ -154,7 +155,7 @@ def test_import_velm_interval_does_not_load_torch():
 
 
 @pytest.mark.parametrize("module", ["velm", "velm.errors", "velm.rounding", "velm.expr", "velm.interval",
-                                    "velm.spec", "velm.reach"])
+                                    "velm.spec", "velm.reach", "velm.certificate"])
 def test_low_modules_load_no_rl_stack(module):
     loaded = _run_fresh(f"import {module}, sys; print(' '.join(sorted(sys.modules)))").split()
     heavy = sorted({m.split(".")[0] for m in loaded if m.split(".")[0] in HEAVY})

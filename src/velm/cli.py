@@ -292,6 +292,49 @@ def bench_model(
     console.print(format_rows(rows), markup=False)
 
 
+@app.command("certificate")
+def certificate_cmd(
+    run_dir: str = typer.Argument(..., help="A run directory (holds certificates/epoch_<k>.json)."),
+    check: bool = typer.Option(False, "--check", help="Also re-prove each certificate with the checker."),
+) -> None:
+    """List the certificates of a run: epoch, benchmark, horizon, coordinates, largest eps, delta_M."""
+    from velm.certificate import check as check_cert, summaries
+
+    try:
+        rows = summaries(run_dir)
+        table = Table(title=f"certificates of {run_dir}")
+        for col in ("epoch", "benchmark", "H", "states", "coordinates", "eps max", "delta_M", "file") + \
+                (("check", "seconds") if check else ()):
+            table.add_column(col)
+        for r in rows:
+            cells = [str(r["epoch"]), r["benchmark"], str(r["horizon"]), str(r["states"]), r["coordinates"],
+                     f"{r['eps_max']:.3g}", "" if r["delta"] is None else f"{r['delta']:.3g}", r["path"].name]
+            if check:
+                res = check_cert(r["path"])
+                cells += ["re-proved" if res.ok else f"NOT re-proved: {res.claim}", f"{res.seconds:.2f}"]
+            table.add_row(*cells)
+    except VelmError as exc:
+        _fail(exc)
+    if not rows:
+        console.print(f"{run_dir}: no certificates (certificates/epoch_<k>.json)")
+        return
+    console.print(table)
+
+
+@app.command("check")
+def check_cmd(cert: str = typer.Argument(..., help="A certificate file (certificates/epoch_<k>.json).")) -> None:
+    """Re-prove every claim of a certificate with the independent checker; exit 0 only if all hold."""
+    from velm.certificate import check as check_cert
+
+    try:
+        res = check_cert(cert)
+    except VelmError as exc:
+        _fail(exc)
+    console.print(f"{cert}: {res.message} [{res.seconds:.2f} s]", markup=False)
+    if not res.ok:
+        raise typer.Exit(code=1)
+
+
 @bench_app.command("reach")
 def bench_reach(
     benchmarks: list[str] = typer.Argument(None, help="Benchmark names (default: all ten)."),

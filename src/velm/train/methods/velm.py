@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from velm import certificate
 from velm.benchmarks import Transitions
 from velm.errors import VerificationFailed
 from velm.reach.options import ReachOptions
@@ -132,6 +133,8 @@ class Velm(Method):
             text = json.dumps(result.to_dict())
             ctx.rd.write_text(f"controllers/epoch_{epoch}.json", text)
             ctx.rd.write_text("controllers/latest.json", text)
+            ctx.rd.write_text(f"certificates/epoch_{epoch}.json",
+                              certificate.to_json(ctx.card, self.model, result, epoch))
             row.update({"verification": Verification.VERIFIED, "verify_iterations": result.iterations,
                         "reach_calls": result.reach_calls, "imitation_loss": result.imitation_loss})
         elif self.verified is not None and st.verified_on_model == st.model_index:
