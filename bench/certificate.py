@@ -20,19 +20,30 @@ import numpy as np  # noqa: E402
 import velm.benchmarks as vb  # noqa: E402
 from velm.bench.shield import heuristic_policy, learned_model  # noqa: E402
 from velm.certificate import check, write  # noqa: E402
-from velm.control import approximate_card  # noqa: E402
+from velm.control import DistillConfig, approximate_card  # noqa: E402
+from velm.control.lqr import dlqr, linearise  # noqa: E402
+
+
+def lqr_policy(card, model):
+    """A stiff LQR policy holding the origin (for ``obstacle+lqr``: verified in modal coordinates only)."""
+    A, B, _ = linearise(model, np.zeros(card.n_state), np.zeros(card.n_action))
+    K = dlqr(A, B, np.eye(card.n_state), np.eye(card.n_action))
+    return lambda S: np.clip(-np.atleast_2d(S) @ K.T, card.action_low, card.action_high)
 
 
 def row(name: str, repeats: int, folder: Path) -> dict:
-    card = vb.card(name)
+    """``name``: a benchmark, or ``<benchmark>+lqr`` for the LQR policy instead of the heuristic one."""
+    base, _, variant = name.partition("+")
+    card = vb.card(base)
     model = learned_model(card, seed=0)
     t0 = time.perf_counter()
-    res = approximate_card(card, model, heuristic_policy(card, model))
+    policy = lqr_policy(card, model) if variant == "lqr" else heuristic_policy(card, model)
+    res = approximate_card(card, model, policy, config=DistillConfig(max_iters=10) if variant else None)
     verify_s = time.perf_counter() - t0
     out = {"benchmark": name, "n": card.n_state, "H": card.horizon, "verified": res.verified}
     if not res.verified:
         return {**out, "note": res.reason[:80]}
-    path = write(folder / f"{name}.json", card, model, res, epoch=1)
+    path = write(folder / f"{name.replace('+', '_')}.json", card, model, res, epoch=1)
     times, result = [], None
     for _ in range(repeats):
         result = check(path)
@@ -45,10 +56,10 @@ def row(name: str, repeats: int, folder: Path) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--benchmarks", default="", help="comma-separated names (default: all ten)")
+    ap.add_argument("--benchmarks", default="", help="comma-separated names (default: all ten and obstacle+lqr)")
     ap.add_argument("--repeats", type=int, default=3, help="checks per certificate (the median is reported)")
     args = ap.parse_args()
-    names = [n for n in args.benchmarks.split(",") if n] or list(vb.names())
+    names = [n for n in args.benchmarks.split(",") if n] or [*vb.names(), "obstacle+lqr"]
     print("| benchmark | n | H | coordinates | state clip | eps max | verify s | certificate KiB | check s | "
           "boxes | re-proved |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")

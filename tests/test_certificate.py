@@ -186,7 +186,11 @@ def test_malformed_certificates_are_certificate_errors(tmp_path):
     for bad in ({}, {**_linear_certificate(1.25), "format": "velm.Certificate/0"},
                 {**_linear_certificate(1.25), "claims": [{"id": "step"}]},
                 {**_linear_certificate(1.25), "boxes": [[["0x1p+0", "0x0p+0"]] * 2] * 2},
-                {**_linear_certificate(1.25), "horizon": 2}):
+                {**_linear_certificate(1.25), "horizon": 2},
+                {**_linear_certificate(1.25), "initial_box": [["-1", "1"], ["-1", "1"]]},   # decimals, not hex
+                {**_linear_certificate(1.25), "safety_formula": "x <= 1 and u <= 1"},        # not a state name
+                {**_linear_certificate(1.25), "model": {**_linear_certificate(1.25)["model"],
+                                                        "expressions": ["+".join(["x"] * 50_000), "v"]}}):
         with pytest.raises(CertificateError):
             check(bad)
     (tmp_path / "c.json").write_text("{not json")

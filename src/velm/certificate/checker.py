@@ -70,6 +70,8 @@ def check(source: str | Path | dict, *, max_depth: int = MAX_DEPTH, max_boxes: i
         cert = _Certificate(_load(source))
         prover = _Prover(cert, max_depth, max_boxes)
         failure = prover.run()
+    except RecursionError:
+        raise CertificateError("an expression or the file is nested too deeply to be read") from None
     finally:
         ctx.prec = old
     seconds = time.perf_counter() - t0
@@ -97,8 +99,10 @@ def _load(source: Any) -> dict:
 def _num(x: Any, what: str, infinite: bool = False) -> float:
     """A double written by ``float.hex`` (``inf``/``-inf`` where ``infinite``)."""
     try:
+        if x.strip().lower().lstrip("+-") not in ("inf", "infinity") and "0x" not in x.lower():
+            raise ValueError(x)         # float.fromhex would read a decimal such as '0.1' as hex digits
         v = float.fromhex(x)
-    except (TypeError, ValueError):
+    except (AttributeError, TypeError, ValueError):
         raise CertificateError(f"{what}: expected a hex float such as '0x1.8p+1', got {x!r}") from None
     if math.isnan(v) or (math.isinf(v) and not infinite):
         raise CertificateError(f"{what}: {x!r} is not a finite number")
