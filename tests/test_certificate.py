@@ -187,6 +187,8 @@ def test_malformed_certificates_are_certificate_errors(tmp_path):
                 {**_linear_certificate(1.25), "claims": [{"id": "step"}]},
                 {**_linear_certificate(1.25), "boxes": [[["0x1p+0", "0x0p+0"]] * 2] * 2},
                 {**_linear_certificate(1.25), "horizon": 2},
+                {**_linear_certificate(1.25), "action_names": ["x"]},
+                {**_linear_certificate(1.25), "claims": ["step"]},
                 {**_linear_certificate(1.25), "initial_box": [["-1", "1"], ["-1", "1"]]},   # decimals, not hex
                 {**_linear_certificate(1.25), "safety_formula": "x <= 1 and u <= 1"},        # not a state name
                 {**_linear_certificate(1.25), "model": {**_linear_certificate(1.25)["model"],

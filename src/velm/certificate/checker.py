@@ -125,7 +125,7 @@ class _Certificate:
             raise CertificateError(f"not a certificate of format {FORMAT!r} (format {d.get('format')!r})")
         try:
             self._read(d)
-        except (KeyError, TypeError) as exc:
+        except (KeyError, TypeError, AttributeError) as exc:
             raise CertificateError(f"a certificate field is missing or malformed: {exc!r}") from None
         except ParseError as exc:
             raise CertificateError(f"cannot read an expression: {exc}") from None
@@ -135,6 +135,9 @@ class _Certificate:
         n, m, H = len(self.states), len(self.actions), d["horizon"]
         if not (isinstance(H, int) and H >= 1 and n >= 1 and m >= 1):
             raise CertificateError("need a positive horizon and at least one state and one action")
+        names = self.states + self.actions
+        if len(set(names)) != n + m or not all(isinstance(v, str) for v in names):
+            raise CertificateError("the state and action names must be distinct strings")
         self.n, self.m, self.H = n, m, H
         act = d["action_box"]
         self.low = _array(act["low"], (m,), "action_box.low", lambda x, w: _num(x, w, infinite=True))
