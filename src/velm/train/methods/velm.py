@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from velm import certificate
 from velm.benchmarks import Transitions
 from velm.errors import VerificationFailed
 from velm.reach.options import ReachOptions
@@ -144,6 +145,8 @@ class Velm(Method):
             text = json.dumps(result.to_dict())
             ctx.rd.write_text(f"controllers/epoch_{epoch}.json", text)
             ctx.rd.write_text("controllers/latest.json", text)
+            ctx.rd.write_text(f"certificates/epoch_{epoch}.json",
+                              certificate.to_json(ctx.card, self.model, result, epoch))
             self.add_tube(result, epoch)
             row.update({"verification": Verification.VERIFIED, "verify_iterations": result.iterations,
                         "reach_calls": result.reach_calls, "imitation_loss": result.imitation_loss,
