@@ -19,6 +19,7 @@ so a killed run resumes with the next episode and plays what the uninterrupted r
 from __future__ import annotations
 
 import json
+import logging
 import time
 from dataclasses import asdict, dataclass, field
 
@@ -30,6 +31,9 @@ from velm.train.methods.base import Method
 from velm.train.records import Verification
 
 __all__ = ["Spice", "SpiceState"]
+
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -65,7 +69,8 @@ class Spice(Method):
             ctx.record_epoch({"note": "random actions", "verification": Verification.NOT_APPLICABLE, "order": ""})
             ctx.state.epoch = 1
             self.checkpoint()
-        while ctx.state.episodes_done < cfg.real_episodes and ctx.state.epoch <= cfg.max_epochs:
+        while (not ctx.state.stop_reason and ctx.state.episodes_done < cfg.real_episodes
+               and ctx.state.epoch <= cfg.max_epochs):
             self.epoch()
 
     def epoch(self) -> None:
@@ -138,13 +143,30 @@ class Spice(Method):
         while ctx.state.episodes_done < st.explore_to:
             if ctx.agent.use_sde:   # gSDE's noise matrix is not in the checkpoint: draw it anew from the restored RNG
                 ctx.agent.policy.reset_noise(1)
-            ep = run_episode(env, propose, ctx.next_episode_seed(), ctx.state.episodes_done)
+            try:
+                ep = run_episode(env, propose, ctx.next_episode_seed(), ctx.state.episodes_done)
+            except ValueError as exc:   # torch refuses NaN parameters of the action distribution
+                if "nan" not in str(exc).lower():
+                    raise
+                self._diverged()
+                break
             ctx.record_episode(ep, "shielded")
             feed_replay(ctx, ep.transitions)
             st.shield_stats = asdict(shield.stats)
             self.checkpoint()
         ctx.rd.event("shield_stats", epoch=ctx.state.epoch, method="spice", **shield.stats.as_dict())
         return shield.stats
+
+    def _diverged(self) -> None:
+        """The real system diverged under the shielded actions (the network got non-finite states and produced
+        NaN): the run stops with a reason and keeps its finished episodes."""
+        ctx, st = self.ctx, self.ctx.state
+        st.stop_reason = (
+            f"SPICE diverged in the real {ctx.card.name} environment after {st.episodes_done} episodes: the "
+            "real states grew without bound under its shielded actions and the network produced NaN; the run "
+            "stopped there and its episodes are kept")
+        log.warning("%s", st.stop_reason)
+        ctx.rd.event("spice_diverged", epoch=st.epoch, episodes_done=st.episodes_done, reason=st.stop_reason)
 
     # ------------------------------------------------------------------ resume
     def restore(self) -> None:
