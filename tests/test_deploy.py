@@ -65,7 +65,10 @@ def test_load_gives_the_shield_of_the_last_epoch(velm_run):
     assert policy.controller_paths[-1] == policy.controller_path
     assert policy.verified.checked and policy.controller is policy.verified.controller
     assert policy.model.n_state == 2 and policy.shield.model is policy.model
-    assert policy.certificates == [] and policy.certificate is None
+    assert policy.certificates and policy.certificate == velm_run / "certificates" / f"epoch_{policy.epoch}.json"
+    assert policy.certificate in policy.certificates
+    tubes = json.loads((velm_run / "controllers" / f"tubes_epoch_{last}.json").read_text())["epochs"]
+    assert len(policy.shield.tubes) == len(tubes) and tubes[0] == policy.epoch   # every tube it explored with
     s = np.zeros(2)
     action, intervened = policy(s, 0)
     assert action.shape == (1,) and isinstance(intervened, bool)
@@ -163,11 +166,12 @@ def test_a_sac_run_loads_unshielded(sac_run):
 
 def test_certificates_are_listed_not_read(velm_run, tmp_path):
     run = _copy(velm_run, tmp_path)
-    (run / "certificates").mkdir()
-    for k in (10, 1, 2):
+    real = sorted(p.name for p in (run / "certificates").glob("epoch_*.json"))
+    for k in (10, 0):
         (run / "certificates" / f"epoch_{k}.json").write_text("not read")
     policy = load(run)
-    assert [p.name for p in policy.certificates] == ["epoch_1.json", "epoch_2.json", "epoch_10.json"]
+    names = [p.name for p in policy.certificates]
+    assert names[0] == "epoch_0.json" and names[-1] == "epoch_10.json" and sorted(names[1:-1]) == real
     assert policy.certificate == run / "certificates" / f"epoch_{policy.epoch}.json"
 
 

@@ -17,8 +17,8 @@ __version__ = "0.1.0"
 
 #: the subpackages and modules that ``velm.<name>`` imports on first access
 _SUBMODULES = frozenset({
-    "bench", "benchmarks", "cli", "control", "deploy", "errors", "experiments", "expr", "interval", "model",
-    "reach", "rounding", "shield", "spec", "train",
+    "bench", "benchmarks", "certificate", "cli", "control", "deploy", "errors", "experiments", "expr", "interval",
+    "mbppo", "model", "reach", "rounding", "shield", "spec", "spice", "train",
 })
 
 __all__ = ["load", "make", "train", "__version__"]

@@ -174,12 +174,14 @@ def _build_shield(run: RunFiles, chosen: EpochShield, agent: Any):
         raise
     except Exception as exc:  # a hashed file that does not parse was not written by this velm
         raise RunDirectoryError(f"{run.path / chosen.model_file} is not a velm model ({exc})") from None
-    run.read(chosen.controller_file)                  # verified against the manifest before it is parsed
-    loaded = VerifiedController.load(run.path / chosen.controller_file)
     clip = None if card.state_clip_low is None else (card.state_clip_low, card.state_clip_high)
-    try:   # a controller from disk shields nothing until it is checked against its model again
-        verified = loaded.recheck(model, card.spec_obj(), state_clip=clip)
-    except VerificationFailed as exc:
-        raise VerificationFailed(f"{run.path / chosen.controller_file} does not verify on "
-                                 f"{run.path / chosen.model_file}: {exc}") from None
-    return Shield(model, verified, agent, state_clip=clip)
+    tubes = []
+    for rel in chosen.controller_files:
+        run.read(rel)                                 # verified against the manifest before it is parsed
+        loaded = VerifiedController.load(run.path / rel)
+        try:   # a controller from disk shields nothing until it is checked against its model again
+            tubes.append(loaded.recheck(model, card.spec_obj(), state_clip=clip))
+        except VerificationFailed as exc:
+            raise VerificationFailed(f"{run.path / rel} does not verify on {run.path / chosen.model_file}: "
+                                     f"{exc}") from None
+    return Shield(model, tubes if len(tubes) > 1 else tubes[0], agent, state_clip=clip)

@@ -7,8 +7,10 @@ and agent it hashed (a run still under way, or killed, is read as its last check
 
 Which shield an epoch explored with follows from the committed rows of epochs.csv: the model of epoch ``k`` is
 ``models/model_<j>.json`` with ``j + 1`` the number of epochs up to ``k`` that re-learned the model, and its
-controller is ``controllers/epoch_<i>.json`` for the last epoch ``i <= k`` whose controller was verified on that
-same model (an epoch that reused a controller explored with it again).
+controllers are the tubes ``controllers/tubes_epoch_<k>.json`` names (the verified controllers of earlier epochs
+the run kept, re-checked on that model, newest first); a run without that file explored with
+``controllers/epoch_<i>.json`` for the last epoch ``i <= k`` whose controller was verified on that same model (an
+epoch that reused a controller explored with it again).
 """
 
 from __future__ import annotations
@@ -34,11 +36,17 @@ _AGENT = "checkpoint/sac.zip"
 
 @dataclass(frozen=True)
 class EpochShield:
-    """The shield an epoch's real episodes went through: its controller file and the model it is verified on."""
+    """The shield an epoch's real episodes went through: its controller files (the tubes, newest first) and the
+    model they are verified on."""
 
     epoch: int
-    controller_epoch: int          # controllers/epoch_<controller_epoch>.json
+    controller_epoch: int          # controllers/epoch_<controller_epoch>.json: the first (newest) tube
     model_index: int               # models/model_<model_index>.json
+    tube_epochs: tuple[int, ...] = ()   # every tube's controllers/epoch_<e>.json (empty: the first one only)
+
+    @property
+    def controller_files(self) -> list[str]:
+        return [f"controllers/epoch_{e}.json" for e in (self.tube_epochs or (self.controller_epoch,))]
 
     @property
     def controller_file(self) -> str:
@@ -83,13 +91,31 @@ class RunFiles:
             if row.get("relearned") in ("1", "True"):
                 model, current = model + 1, None      # a controller is verified for one model only
             verification = row.get("verification", "")
-            if verification == Verification.VERIFIED.value:
+            tubes = self._tubes(epoch) if verification in (Verification.VERIFIED.value,
+                                                           Verification.REUSED.value) else None
+            if tubes:
+                current = EpochShield(epoch, tubes[0], model, tubes)
+            elif verification == Verification.VERIFIED.value:
                 current = EpochShield(epoch, epoch, model)
             elif verification == Verification.NO_EXPLORATION.value:
                 current = None
             if epoch >= 1:
-                out[epoch] = None if current is None else EpochShield(epoch, current.controller_epoch, model)
+                out[epoch] = None if current is None else EpochShield(epoch, current.controller_epoch, model,
+                                                                      current.tube_epochs)
         return out
+
+    def _tubes(self, epoch: int) -> tuple[int, ...]:
+        """The epochs of the tubes epoch ``epoch`` explored with (``controllers/tubes_epoch_<epoch>.json``;
+        empty when the run did not write it)."""
+        rel = f"controllers/tubes_epoch_{epoch}.json"
+        if rel not in self._manifest.get("files", {}):
+            return ()
+        d = self.read_json(rel)
+        epochs = d.get("epochs") if isinstance(d, dict) else None
+        if not isinstance(epochs, list) or not epochs or not all(isinstance(e, int) and e >= 1 for e in epochs):
+            raise RunDirectoryError(f"{self.path / rel} does not name the tubes of epoch {epoch} "
+                                    "(expected {\"epochs\": [e, ...]})")
+        return tuple(epochs)
 
     def last_epoch_episodes(self) -> tuple[int | None, list[int]]:
         """The last epoch that played real episodes and the seeds of its episodes (the run's final policy played

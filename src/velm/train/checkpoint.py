@@ -32,7 +32,7 @@ __all__ = ["save", "restore_shared", "restore_rngs", "truncate_rows"]
 _STATE = "checkpoint/state.json"
 _DATA = "checkpoint/data.npz"
 #: files written before a checkpoint and read back by a resume, recorded (hashed) by every checkpoint
-_KEPT_GLOBS = ("models/*.json", "controllers/epoch_*.json")
+_KEPT_GLOBS = ("models/*.json", "controllers/epoch_*.json", "controllers/tubes_epoch_*.json", "certificates/*.json")
 
 
 def save(ctx, method_state: Any, *, agent: bool = True) -> None:
