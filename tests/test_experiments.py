@@ -31,13 +31,13 @@ MICRO = {
 }
 
 
-def _check_report(root: Path) -> str:
+def _check_report(root: Path, benchmarks: tuple[str, ...] = ("pendulum", "acc")) -> str:
     md = report(root)
     text = md.read_text()
     for f in ("figure4.png", "figure5.png", "table1.csv", "table2.csv", "summary.csv"):
         assert (root / f).stat().st_size > 0, f
     assert "Table 1" in text and "Table 2" in text and "unsafe steps after epoch 0 across the grid" in text
-    for b in ("pendulum", "acc"):
+    for b in benchmarks:
         assert f"| {b} | velm |" in text and f"| {b} | sac |" in text
     return text
 
@@ -109,13 +109,15 @@ def test_ray_backend_runs_the_micro_grid(tmp_path):
     except Exception as exc:  # pragma: no cover - depends on the machine
         pytest.skip(f"Ray cannot start on this machine: {exc}")
     try:
-        grid = {**MICRO, "name": "ray_micro"}
+        # one benchmark x two seeds x both methods: every Ray worker starts a fresh interpreter (imports and the
+        # compiled kernels' cache), so the local-backend test above runs the whole micro grid instead
+        grid = {**MICRO, "name": "ray_micro", "benchmarks": ["pendulum"]}
         result = run(grid, tmp_path, backend="ray", workers=2)
     finally:
         ray.shutdown()
     assert not result.failed, [o.error for o in result.failed]
-    assert sum(o.status == "finished" for o in result.outcomes) == 8
-    _check_report(result.path)
+    assert sum(o.status == "finished" for o in result.outcomes) == 4
+    _check_report(result.path, ("pendulum",))
 
 
 def test_grid_validation_errors():
