@@ -47,3 +47,20 @@ def test_a_training_run_writes_checkable_certificates(tmp_path):
     assert missing.exit_code == 2 and "cannot read the certificate" in missing.output
     empty = runner.invoke(app, ["certificate", str(tmp_path)])
     assert empty.exit_code == 0 and "no certificates" in empty.output
+
+
+def test_tubes_kept_on_a_new_model_get_their_own_certificates(tmp_path):
+    """A tube re-checked on a re-learned model is a new claim: its certificate on that model is written and
+    re-proves."""
+    run = train("pendulum", "quick", seed=0, out=tmp_path, plots=False,
+                **{**TINY, "max_epochs": 2, "real_episodes": 6, "relearn": "always"}).path
+    events = [json.loads(x) for x in (run / "events.jsonl").read_text().splitlines()]
+    kept = [(e["epoch"], k) for e in events if e["event"] == "tubes_rechecked" and e["why"] == "model_learned"
+            for k in e["kept"]]
+    learned = {e["epoch"]: e["index"] for e in events if e["event"] == "model_learned"}
+    assert kept, "the run kept no tube across a new model: the test needs one"
+    for epoch, tube in kept:
+        path = run / "certificates" / f"epoch_{tube}_on_model_{learned[epoch]}.json"
+        assert path.exists(), path
+        res = check(path)
+        assert res.ok, res.message

@@ -186,6 +186,10 @@ class Velm(Method):
                      dropped=[st.tube_epochs[k] for k, _ in res.dropped], reach_calls=res.reach_calls)
         self.tubes = res.kept
         st.tube_epochs = [st.tube_epochs[k] for k in res.kept_index]
+        if why == "model_learned":   # each kept tube is a new claim, on the new model: its own certificate
+            for e, tube in zip(st.tube_epochs, self.tubes):
+                ctx.rd.write_text(f"certificates/epoch_{e}_on_model_{st.model_index}.json",
+                                  certificate.to_json(ctx.card, self.model, tube, e))
 
     def start_exploring(self, row: dict) -> None:
         """Commit the epoch's steps 1-3: its row so far and the shielded episodes it will play."""
