@@ -25,7 +25,7 @@ import re
 import sys
 from dataclasses import dataclass
 from fractions import Fraction
-from typing import Callable, Iterable, Mapping, Sequence
+from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import sympy
 from sympy.printing.str import StrPrinter
@@ -33,6 +33,7 @@ from sympy.printing.str import StrPrinter
 from velm.errors import ExpressionError, SpecError
 
 __all__ = [
+    "as_sympy",
     "Node",
     "Num",
     "Name",
@@ -636,6 +637,16 @@ class _TextPrinter(StrPrinter):
         return "1 <= 0"
 
 
+def as_sympy(expr: Any) -> sympy.Expr:
+    """``expr`` (a SymPy object or a number) as a SymPy expression; never text, which ``sympy.sympify`` would
+    evaluate as Python: parse text with :func:`parse_arith`."""
+    try:
+        return sympy.sympify(expr, strict=True)
+    except sympy.SympifyError:
+        raise ExpressionError(f"expected a SymPy expression or a number, got {type(expr).__name__} "
+                              f"{str(expr)[:80]!r}; parse text with velm.expr.parse_arith") from None
+
+
 def expr_to_text(expr: sympy.Expr) -> str:
     """Print ``expr`` so that :func:`parse_arith` reads back exactly the same function."""
-    return _TextPrinter({"order": "none"}).doprint(exact_floats(sympy.sympify(expr)))
+    return _TextPrinter({"order": "none"}).doprint(exact_floats(as_sympy(expr)))

@@ -23,6 +23,7 @@ import numpy as np
 import sympy
 
 from velm.errors import ExpressionError
+from velm.expr import as_sympy
 from velm.rounding import PHASE_SLACK, TRIG_MAX, enclose_rational, next_down, next_up, widen_hi, widen_lo
 
 __all__ = ["Interval", "eval_sympy", "PI", "enclose_rational", "next_down", "next_up"]
@@ -428,4 +429,4 @@ def eval_sympy(expr: sympy.Expr, env: Mapping[sympy.Symbol, Interval]) -> Interv
             return acc
         raise ExpressionError(f"interval evaluation does not support {e.func.__name__} in {e}")
 
-    return walk(sympy.sympify(expr))
+    return walk(as_sympy(expr))

@@ -19,6 +19,7 @@ import numpy as np
 import sympy
 
 from velm.errors import ExpressionError
+from velm.expr import as_sympy
 from velm.interval import Interval, eval_sympy
 from velm.rounding import gamma
 
@@ -76,7 +77,7 @@ def compile_program(exprs: Sequence[sympy.Expr], inputs: Sequence[sympy.Symbol],
     With ``linear_head`` the terms ``c * input`` and the constants of each output's top-level sum are kept
     apart as an exact-rational matrix (applied as one matrix product by the kernel ``run_program``); only the
     remaining terms become ops."""
-    exprs = [sympy.sympify(e) for e in exprs]
+    exprs = [as_sympy(e) for e in exprs]
     by_name = {s.name: i for i, s in enumerate(inputs)}
     ops: list[Op] = [Op("in", n=i) for i in range(len(inputs))]
     memo: dict[sympy.Basic, int] = {}
