@@ -55,9 +55,13 @@ class DeployedPolicy:
         self.model_path = run.path / epoch_shield.model_file if epoch_shield is not None else None
         self.controller_paths = run.epoch_files("controllers")
         self.certificates = run.epoch_files(CERTIFICATES)
-        mine = [p for p in self.certificates if epoch_shield is not None
-                and p.name == f"epoch_{epoch_shield.controller_epoch}.json"]
-        self.certificate: Path | None = mine[0] if mine else None
+        self.certificate: Path | None = None
+        if epoch_shield is not None:   # the first tube's certificate on this model (a kept tube has its own)
+            e, j = epoch_shield.controller_epoch, epoch_shield.model_index
+            for name in (f"epoch_{e}_on_model_{j}.json", f"epoch_{e}.json"):
+                if (run.path / CERTIFICATES / name).is_file():
+                    self.certificate = run.path / CERTIFICATES / name
+                    break
         self.run_files, self._epoch_shield = run, epoch_shield
         self._act = as_batch_policy(agent, run.card.n_action)
         self._low, self._high = run.card.action_low, run.card.action_high
