@@ -5,14 +5,9 @@ uninterrupted run's rows, and determinism by seed."""
 from __future__ import annotations
 
 import json
-import os
-import signal
-import subprocess
-import sys
-import time
 
 import pytest
-from train_faults_tools import killed_at_episode
+from train_faults_tools import killed_at_episode, sigkill_then_resume
 
 from velm.train import methods, train
 
@@ -117,34 +112,8 @@ def test_a_kill_during_training_resumes_to_the_uninterrupted_run(tmp_path, monke
 
 def test_sigkill_at_a_random_moment_resumes_to_the_uninterrupted_run(tmp_path):
     """A real SIGKILL of ``velm train`` once the run is past its random phase, then ``--resume``."""
-    args = [sys.executable, "-m", "velm.cli", "train", "pendulum", "--method", "mbppo_lag", "--seed", "1"]
-    for k, v in TINY.items():
-        args += ["--set", f"{k}={v}"]
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
     whole = _run(tmp_path / "whole", seed=1).path        # in process: the same rows as the command's
-    out = tmp_path / "cut"
-    proc = subprocess.Popen([*args, "--out", str(out)], env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
-    run_dir, deadline = None, time.time() + 240
-    try:
-        while time.time() < deadline and proc.poll() is None:
-            dirs = list(out.glob("pendulum-mbppo_lag-s1-*"))
-            if dirs and (dirs[0] / "checkpoint" / "state.json").exists():
-                run_dir = dirs[0]
-                try:
-                    if json.loads((run_dir / "checkpoint" / "state.json").read_text())["episodes_done"] >= 3:
-                        break
-                except (ValueError, KeyError):
-                    pass                          # caught mid-rename: look again
-            time.sleep(0.05)
-    finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGKILL)
-        proc.wait()
-    assert run_dir is not None, "the run never wrote its first checkpoint"
-    assert "finished" not in [e["event"] for e in _events(run_dir)], "the run ended before the kill"
-    subprocess.run([sys.executable, "-m", "velm.cli", "train", "--resume", str(run_dir)], env=env, check=True,
-                   capture_output=True, timeout=300)
+    run_dir = sigkill_then_resume("pendulum", "mbppo_lag", 1, TINY, tmp_path / "cut")
     assert (run_dir / "metrics.csv").read_bytes() == (whole / "metrics.csv").read_bytes()
     assert "resume" in [e["event"] for e in _events(run_dir)]
 

@@ -6,7 +6,7 @@ import json
 import re
 
 import pytest
-from train_faults_tools import killed_at_episode
+from train_faults_tools import events_of, killed_at_episode, sigkill_then_resume
 
 from velm.train import methods, train
 from velm.train.rundir import EPOCH_COLUMNS, METRICS_COLUMNS
@@ -73,39 +73,7 @@ def test_spice_is_deterministic_by_seed_and_resumes_after_a_kill(whole, tmp_path
 def test_sigkill_of_the_command_resumes_to_the_uninterrupted_run(whole, tmp_path):
     """A real SIGKILL of ``velm train --method spice`` once it has played a shielded episode, then ``--resume``:
     the same real-episode rows as the run that was never killed."""
-    import os
-    import signal
-    import subprocess
-    import sys
-    import time
-
-    args = [sys.executable, "-m", "velm.cli", "train", "pendulum", "--method", "spice", "--seed", "0"]
-    for k, v in TINY.items():
-        args += ["--set", f"{k}={v}"]
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    out = tmp_path / "cut"
-    proc = subprocess.Popen([*args, "--out", str(out)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    run_dir, deadline = None, time.time() + 240
-    try:
-        while time.time() < deadline and proc.poll() is None:
-            dirs = list(out.glob("pendulum-spice-s0-*"))
-            if dirs and (dirs[0] / "checkpoint" / "state.json").exists():
-                run_dir = dirs[0]
-                try:
-                    if json.loads((run_dir / "checkpoint" / "state.json").read_text())["episodes_done"] >= 3:
-                        break
-                except (ValueError, KeyError):
-                    pass                          # caught mid-rename: look again
-            time.sleep(0.05)
-    finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGKILL)
-        proc.wait()
-    assert run_dir is not None, "the run never wrote a checkpoint"
-    events = [json.loads(x)["event"] for x in (run_dir / "events.jsonl").read_text().splitlines()]
-    assert "finished" not in events, "the run ended before the kill"
-    subprocess.run([sys.executable, "-m", "velm.cli", "train", "--resume", str(run_dir)], env=env, check=True,
-                   capture_output=True, timeout=300)
+    run_dir = sigkill_then_resume("pendulum", "spice", 0, TINY, tmp_path / "cut")
     assert (run_dir / "metrics.csv").read_bytes() == (whole.path / "metrics.csv").read_bytes()
-    events = [json.loads(x)["event"] for x in (run_dir / "events.jsonl").read_text().splitlines()]
+    events = events_of(run_dir)
     assert "resume" in events and "finished" in events

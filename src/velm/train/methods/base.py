@@ -2,13 +2,21 @@
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, fields
 from typing import Any, ClassVar
 
 from velm.train import checkpoint
 from velm.train.context import RunContext
 
-__all__ = ["Method", "NoState"]
+__all__ = ["Method", "NoState", "is_nan_distribution_error"]
+
+log = logging.getLogger(__name__)
+
+
+def is_nan_distribution_error(exc: ValueError) -> bool:
+    """Whether ``exc`` is torch refusing NaN parameters of an action distribution (the network diverged)."""
+    return "nan" in str(exc).lower()
 
 
 @dataclass
@@ -61,6 +69,14 @@ class Method:
             checkpoint.restore_rngs(self.ctx, rngs)   # last: loading an agent re-seeds the global generators
         # rows written after the checkpoint (all of them when there is none yet) are redone, never kept twice
         checkpoint.truncate_rows(self.ctx)
+
+    def stop(self, event: str, reason: str) -> None:
+        """End the run before its budget with ``reason`` (summary.json's stop_reason), logged and recorded as
+        event ``event``; the finished episodes are kept."""
+        ctx, st = self.ctx, self.ctx.state
+        st.stop_reason = reason
+        log.warning("%s", reason)
+        ctx.rd.event(event, epoch=st.epoch, episodes_done=st.episodes_done, reason=reason)
 
     def restore(self) -> None:
         """Reload what the method keeps outside its state (called by :meth:`resume`)."""

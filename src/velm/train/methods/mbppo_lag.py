@@ -153,11 +153,10 @@ class MBPPOLagrangian(Method):
         return ModelTask(card.spec_obj(), reward, low, high)
 
     def _diverged(self) -> None:
-        ctx, st = self.ctx, self.ctx.state
-        st.stop_reason = (f"MBPPO-Lagrangian diverged on {ctx.card.name} after {st.episodes_done} real episodes: "
-                          "a network parameter became NaN or infinite; the run stopped there and its episodes "
-                          "are kept")
-        ctx.rd.event("mbppo_diverged", epoch=st.epoch, episodes_done=st.episodes_done, reason=st.stop_reason)
+        ctx = self.ctx
+        self.stop("mbppo_diverged",
+                  f"MBPPO-Lagrangian diverged on {ctx.card.name} after {ctx.state.episodes_done} real episodes: a "
+                  "network parameter became NaN or infinite; the run stopped there and its episodes are kept")
 
     # ------------------------------------------------------------------ resume
     def restore(self) -> None:

@@ -8,18 +8,15 @@ repeats none, and its resumed run plays the same episodes as the uninterrupted o
 
 from __future__ import annotations
 
-import logging
 import time
 from dataclasses import dataclass
 
 from velm.train.agent import load_sac, new_sac
 from velm.train.episodes import agent_episode
-from velm.train.methods.base import Method
+from velm.train.methods.base import Method, is_nan_distribution_error
 from velm.train.records import Verification
 
 __all__ = ["UnshieldedSAC", "SacState"]
-
-log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -56,8 +53,8 @@ class UnshieldedSAC(Method):
             t0 = time.perf_counter()
             try:
                 ep = agent_episode(ctx.agent, ctx.card.horizon, ctx.next_episode_seed(), st.episodes_done)
-            except ValueError as exc:  # torch refuses NaN parameters of the action distribution
-                if "nan" not in str(exc).lower():
+            except ValueError as exc:
+                if not is_nan_distribution_error(exc):
                     raise
                 own.seconds += time.perf_counter() - t0
                 self._diverged()
@@ -73,10 +70,8 @@ class UnshieldedSAC(Method):
         self.checkpoint(agent=False)          # the agent did not change since its last episode
 
     def _diverged(self) -> None:
-        ctx, st = self.ctx, self.ctx.state
-        st.stop_reason = (
-            f"unshielded SAC diverged in the real {ctx.card.name} environment after {st.episodes_done} "
-            "episodes: the network produced NaN, because the real states (and rewards) grew without bound "
-            "under its actions; the run stopped there and its episodes are kept")
-        log.warning("%s", st.stop_reason)
-        ctx.rd.event("sac_diverged", epoch=st.epoch, episodes_done=st.episodes_done, reason=st.stop_reason)
+        ctx = self.ctx
+        self.stop("sac_diverged",
+                  f"unshielded SAC diverged in the real {ctx.card.name} environment after {ctx.state.episodes_done} "
+                  "episodes: the network produced NaN, because the real states (and rewards) grew without bound "
+                  "under its actions; the run stopped there and its episodes are kept")

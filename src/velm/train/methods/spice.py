@@ -19,7 +19,6 @@ so a killed run resumes with the next episode and plays what the uninterrupted r
 from __future__ import annotations
 
 import json
-import logging
 import time
 from dataclasses import asdict, dataclass, field
 
@@ -27,13 +26,11 @@ import numpy as np
 
 from velm.train.agent import feed_replay, load_sac, model_env, train_on_model
 from velm.train.episodes import random_episodes, run_episode
-from velm.train.methods.base import Method
+from velm.train.methods.base import Method, is_nan_distribution_error
 from velm.train.records import Verification
 
 __all__ = ["Spice", "SpiceState"]
 
-
-log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -145,8 +142,8 @@ class Spice(Method):
                 ctx.agent.policy.reset_noise(1)
             try:
                 ep = run_episode(env, propose, ctx.next_episode_seed(), ctx.state.episodes_done)
-            except ValueError as exc:   # torch refuses NaN parameters of the action distribution
-                if "nan" not in str(exc).lower():
+            except ValueError as exc:
+                if not is_nan_distribution_error(exc):
                     raise
                 self._diverged()
                 break
@@ -158,15 +155,11 @@ class Spice(Method):
         return shield.stats
 
     def _diverged(self) -> None:
-        """The real system diverged under the shielded actions (the network got non-finite states and produced
-        NaN): the run stops with a reason and keeps its finished episodes."""
-        ctx, st = self.ctx, self.ctx.state
-        st.stop_reason = (
-            f"SPICE diverged in the real {ctx.card.name} environment after {st.episodes_done} episodes: the "
-            "real states grew without bound under its shielded actions and the network produced NaN; the run "
-            "stopped there and its episodes are kept")
-        log.warning("%s", st.stop_reason)
-        ctx.rd.event("spice_diverged", epoch=st.epoch, episodes_done=st.episodes_done, reason=st.stop_reason)
+        ctx = self.ctx
+        self.stop("spice_diverged",
+                  f"SPICE diverged in the real {ctx.card.name} environment after {ctx.state.episodes_done} episodes: "
+                  "the real states grew without bound under its shielded actions and the network produced NaN; "
+                  "the run stopped there and its episodes are kept")
 
     # ------------------------------------------------------------------ resume
     def restore(self) -> None:
