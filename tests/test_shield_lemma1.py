@@ -4,6 +4,7 @@ the union of the verified sets B_0..B_t."""
 
 import numpy as np
 import pytest
+from lemma1_tools import noisy_model_step
 
 import velm.benchmarks as vb
 from velm.control import approximate_card
@@ -61,15 +62,9 @@ def test_shielded_rollouts_stay_safe_and_inside_the_sets(verified_problem, adver
     shield = Shield(model, v, adversarial_policy(card, adversary, seed=1), state_clip=clip)
     S = rng.uniform(card.init_low, card.init_high, size=(ROLLOUTS, model.n_state))
     assert in_union(v, S, 0).all()
-    eps = model.eps * (1 - 1e-9)  # strictly inside F: the double rounding of f is far smaller
-    half = ROLLOUTS // 2
     for t in range(card.horizon):
         A, _ = shield.batch(S, t)
-        W = np.concatenate([rng.uniform(-1, 1, size=(half, S.shape[1])),
-                            rng.choice([-1.0, 1.0], size=(ROLLOUTS - half, S.shape[1]))]) * eps
-        S = model.predict(S, A) + W
-        if clip is not None:
-            S = np.clip(S, *clip)
+        S = noisy_model_step(model, S, A, rng, clip)
         assert spec.holds(S).all(), f"unsafe state at step {t + 1}"
         assert in_union(v, S, t + 1).all(), f"a state left the verified sets at step {t + 1}"
     st = shield.stats

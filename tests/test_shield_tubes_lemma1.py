@@ -6,6 +6,7 @@ tube the state is in) and checks that the tubes are actually switched between.""
 
 import numpy as np
 import pytest
+from lemma1_tools import noisy_model_step
 
 import velm.benchmarks as vb
 from velm.bench.shield import adversarial_policy, heuristic_policy, learned_model
@@ -63,15 +64,9 @@ def test_shielded_rollouts_with_several_tubes_stay_safe_and_inside_a_tube(tubes_
     shield = Shield(model, tubes, adversarial_policy(card, adversary, seed=1), state_clip=clip)
     assert shield.n_tubes == 2
     S = rng.uniform(card.init_low, card.init_high, size=(ROLLOUTS, model.n_state))
-    eps = model.eps * (1 - 1e-9)  # strictly inside F: the double rounding of f is far smaller
-    half = ROLLOUTS // 2
     for t in range(card.horizon):
         A, _ = shield.batch(S, t)
-        W = np.concatenate([rng.uniform(-1, 1, size=(half, S.shape[1])),
-                            rng.choice([-1.0, 1.0], size=(ROLLOUTS - half, S.shape[1]))]) * eps
-        S = model.predict(S, A) + W
-        if clip is not None:
-            S = np.clip(S, *clip)
+        S = noisy_model_step(model, S, A, rng, clip)
         assert spec.holds(S).all(), f"unsafe state at step {t + 1}"
         assert in_some_tube(tubes, S, t + 1).all(), f"a state left every tube at step {t + 1}"
     st = shield.stats
