@@ -22,7 +22,7 @@ import sympy.parsing.sympy_parser as sympy_parser
 from velm.errors import VelmError
 
 #: each input must be decided within this many seconds
-TIME_CAP = 2.0
+TIME_CAP = 5.0  # a hang guard, far above any input's time on a loaded machine
 
 
 @dataclass

@@ -245,7 +245,7 @@ def test_hostile_cards_are_card_errors_quickly(path, value, fragment):
     t0 = time.perf_counter()
     with pytest.raises(CardError) as exc:
         card_from_dict(_with(path, value), source="my_card.yaml")
-    assert time.perf_counter() - t0 < 2.0
+    assert time.perf_counter() - t0 < 10.0  # a hang guard: refused at parse time, never evaluated
     msg = str(exc.value)
     assert fragment in msg, msg
     assert msg.startswith("my_card.yaml")

@@ -15,6 +15,8 @@ import numpy as np
 import pytest
 import yaml
 
+from velm.experiments.runner import cell_finished
+
 MICRO = Path(__file__).resolve().parents[1] / "grids" / "micro.yaml"
 ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
 
@@ -66,22 +68,17 @@ def _rows(out: Path) -> int:
     return n
 
 
-def _under_way(out: Path) -> bool:
-    """Some cell under ``out`` has started (events.jsonl) and not finished: a kill now must be resumed."""
-    for ev in out.glob("*/cells/*/events.jsonl"):
-        try:
-            text = ev.read_text()
-        except OSError:
-            continue
-        if '"finished"' not in text:
-            return True
-    return False
+def _under_way(out: Path) -> set[str]:
+    """The cells under ``out`` that have their config.json (a cell killed before it is started afresh: nothing of
+    value inside) and are not finished by the runner's own test (a summary can be written while the plots are
+    still drawn): a later driver must resume each of them."""
+    return {c.parent.name for c in out.glob("*/cells/*/config.json") if not cell_finished(c.parent)}
 
 
-def _kill_at(grid: Path, out: Path, target: int, jitter: float, tmp_path: Path) -> tuple[set[int], bool]:
+def _kill_at(grid: Path, out: Path, target: int, jitter: float, tmp_path: Path) -> tuple[set[int], set[str]]:
     """Run the driver until ``target`` real-episode rows exist under ``out`` (then ``jitter`` s more) and kill
-    it with SIGKILL; return the workers seen and whether a cell was under way at the kill. Every worker must
-    be gone 10 s after."""
+    it with SIGKILL; return the workers seen and the cells under way at the kill. Every worker must be gone
+    10 s after."""
     log = open(tmp_path / "driver.log", "w+")
     proc = subprocess.Popen(_command(grid, out), env=ENV, stdout=log, stderr=subprocess.STDOUT)
     workers: set[int] = set()
@@ -92,9 +89,8 @@ def _kill_at(grid: Path, out: Path, target: int, jitter: float, tmp_path: Path) 
     while time.monotonic() < end and proc.poll() is None:
         workers |= _children(proc.pid)
         time.sleep(0.2)
-    hit = False
-    if proc.poll() is None:
-        hit = _under_way(out)
+    killed = proc.poll() is None
+    if killed:
         proc.kill()
         proc.wait()
     else:                    # it ended before the kill: it must have finished the grid
@@ -105,7 +101,8 @@ def _kill_at(grid: Path, out: Path, target: int, jitter: float, tmp_path: Path) 
     while any(_alive(w) for w in workers) and time.monotonic() < deadline:
         time.sleep(0.2)
     assert not [w for w in workers if _alive(w)], "workers outlived their killed driver"
-    return workers, hit
+    # judged once every worker is gone, when no cell can change any more
+    return workers, _under_way(out) if killed else set()
 
 
 def _check(tmp_path: Path, kills: int, seed: int, full: bool) -> None:
@@ -121,22 +118,20 @@ def _check(tmp_path: Path, kills: int, seed: int, full: bool) -> None:
     targets = [1, *rng.integers(1, total, size=kills - 1)]
     jitters = [0.0, *rng.uniform(0.0, 0.3, size=kills - 1)]
     killed_out = tmp_path / "killed"
-    seen_workers, hits = 0, 0
+    seen_workers, hit = 0, set[str]()
     for target, jitter in zip(targets, jitters):
-        workers, hit = _kill_at(grid, killed_out, max(int(target), _rows(killed_out) + 1), float(jitter), tmp_path)
-        seen_workers, hits = seen_workers + len(workers), hits + hit
+        workers, cut = _kill_at(grid, killed_out, max(int(target), _rows(killed_out) + 1), float(jitter), tmp_path)
+        seen_workers, hit = seen_workers + len(workers), hit | cut
     subprocess.run(_command(grid, tmp_path / "killed"), env=ENV, check=True, capture_output=True, timeout=900)
     assert seen_workers > 0
     whole, killed = tmp_path / "whole" / raw["name"] / "cells", tmp_path / "killed" / raw["name"] / "cells"
     cells = sorted(d.name for d in whole.iterdir())
     assert cells == sorted(d.name for d in killed.iterdir()) and cells
-    resumes = 0
     for c in cells:
         assert (killed / c / "metrics.csv").read_bytes() == (whole / c / "metrics.csv").read_bytes(), c
         events = [json.loads(x)["event"] for x in (killed / c / "events.jsonl").read_text().splitlines()]
-        resumes += events.count("resume")
-    assert hits >= 1, "no kill hit a cell under way"
-    assert resumes >= hits       # every kill that hit a cell under way was resumed
+        assert c not in hit or "resume" in events, f"{c} was cut by a kill and never resumed"
+    assert hit, "no kill hit a cell under way"
 
 
 def test_killed_driver_resumes_to_the_same_cells_and_leaves_no_workers(tmp_path):
