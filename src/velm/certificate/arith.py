@@ -245,6 +245,13 @@ class Slope:
         """The value is one of the two (an undecided condition): no slope."""
         return Slope(self.v.hull(o.v), self.c.hull(o.c), None)
 
+    def excess_weights(self, Z: list[Iv]) -> list[float] | None:
+        """Per side j, width(s_j) * width(Z_j): what side j adds to the centred form's width beyond the
+        linear part (None without slopes). Only guides the bisection."""
+        if self.s is None or self.s == 0:
+            return None
+        return [float((sj.hi - sj.lo) * (zj.hi - zj.lo)) for sj, zj in zip(self.s, Z)]
+
     def enclosure(self, Z: list[Iv], centre: list[arb]) -> Iv:
         """The natural enclosure intersected with the centred form c + sum_j s_j (Z_j - c_j)."""
         if self.s is None:

@@ -16,8 +16,11 @@ How each claim is re-proved (the claims are listed in :data:`velm.certificate.sc
 - ``step i``: over the box Z = B_i, with x = T^-1 z and a = clip(K_i z + b_i, low, high), the expressions f are
   evaluated in the slope arithmetic of :mod:`velm.certificate.arith` (natural interval enclosure intersected
   with the centred form at the box's midpoint); T f + T [-eps, eps] (and, for T = I, the state clip) must lie
-  in B_{i+1}. Where it does not, the box is bisected along its widest side (relative to B_i) and each half
-  is checked, down to ``max_depth`` bisections and at most ``max_boxes`` boxes per claim.
+  in B_{i+1}. Where it does not, the box is bisected and each half is checked, down to ``max_depth``
+  bisections and at most ``max_boxes`` boxes per claim. The side cut is the one that adds most to the
+  centred form's width of the first output that is not inside (width of its slope times the side's width);
+  without a slope, the widest side relative to B_i.
+  The choice of side only decides how fast the check ends, never what it proves.
 - ``clip i`` (transformed coordinates with a state clip): T^-1 B_i lies in the clip box, i = 1..H.
 - ``safe i``: the formula, read three-valued over the box T^-1 Z (true at every point, at none, undecided),
   is true for Z = B_i, i = 1..H, with the same bisection when undecided.
@@ -288,8 +291,10 @@ class _Prover:
                                   f"[{_show(b.lo)}, {_show(b.hi)}]")
                 return
 
-    def prove(self, root: list[Iv], test: Callable[[list[Iv]], str | None]) -> str | None:
-        """None when ``test`` (None: proved) holds on ``root`` or on the boxes of a bisection of it."""
+    def prove(self, root: list[Iv], test: Callable[[list[Iv]], "str | tuple[str, list[float]] | None"]
+              ) -> str | None:
+        """None when ``test`` holds on ``root`` or on the boxes of a bisection of it. ``test`` returns None
+        (proved), a reason, or a reason and a weight per side (the side of largest weight is cut)."""
         widths = [float(z.hi - z.lo) for z in root]
         stack, evaluated = [(root, 0)], 0
         while stack:
@@ -302,8 +307,11 @@ class _Prover:
                 why = str(exc)
             if why is None:
                 continue
+            why, weights = why if isinstance(why, tuple) else (why, None)
             rel = [float(z.hi - z.lo) / w if w > 0 else 0.0 for z, w in zip(Z, widths)]
-            j = max(range(len(Z)), key=rel.__getitem__)
+            if weights is None or not any(w > 0 for w, r in zip(weights, rel) if r > 0):
+                weights = rel
+            j = max((k for k in range(len(Z)) if rel[k] > 0), key=weights.__getitem__, default=0)
             if depth >= self.max_depth or evaluated + len(stack) >= self.max_boxes or rel[j] == 0.0:
                 return f"{why} (on a box after {depth} bisections, {evaluated} boxes evaluated)"
             mid = ((Z[j].lo + Z[j].hi) / 2).mid()
@@ -311,7 +319,7 @@ class _Prover:
                 stack.append((Z[:j] + [half] + Z[j + 1:], depth + 1))
         return None
 
-    def step(self, Z: list[Iv], i: int) -> str | None:
+    def step(self, Z: list[Iv], i: int) -> tuple[str, list[float] | None] | None:
         c = self.c
         centre = [((z.lo + z.hi) / 2).mid() for z in Z]
         zs = [Slope(z, iv_point(m), u) for z, m, u in zip(Z, centre, self.units)]
@@ -334,7 +342,7 @@ class _Prover:
                 out = Iv(max(min(out.lo, hi), lo), max(min(out.hi, hi), lo))
             if not out.inside(b):
                 return (f"{self.coord_names[k]} reaches [{_show(out.lo)}, {_show(out.hi)}], B_{i + 1} is "
-                        f"[{_show(b.lo)}, {_show(b.hi)}]")
+                        f"[{_show(b.lo)}, {_show(b.hi)}]"), y.excess_weights(Z)
         return None
 
     def safe(self, Z: list[Iv]) -> str | None:
