@@ -280,8 +280,10 @@ def _exp_sin_model() -> SymbolicModel:
 
 def _shield_misses(points: list[tuple[float, float]]) -> int:
     """How many outputs of the scalar and batch enclosures of exp(x), sin(y), x y / 10 + x^3 - y / 3 at the
-    points miss the exact value (200-bit balls)."""
-    pe = PointEnclosure(_exp_sin_model())
+    points miss the exact value (200-bit balls). The interpreters, whose rounding helpers a test can replace;
+    the compiled kernel the shield uses for such a model is checked against arb in test_reach_jit and
+    test_shield_pointeval."""
+    pe = PointEnclosure(_exp_sin_model(), compiled=False)
     misses = 0
     S = np.array([(x, y, 0.0) for x, y in points])
     A = np.zeros((len(points), 1))

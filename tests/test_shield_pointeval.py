@@ -79,13 +79,15 @@ def check_sound(model, pe, s, a, batch_lo=None, batch_hi=None):
 MODELS = ["pendulum", "cartpole", "lalo", "obstacle"]
 
 
+@pytest.mark.parametrize("compiled", [True, False], ids=["reach kernel", "interpreter"])
 @pytest.mark.parametrize("name", MODELS)
 @settings(max_examples=40, deadline=None)
 @given(data=st.data())
-def test_enclosure_contains_exact_value(name, data):
+def test_enclosure_contains_exact_value(name, compiled, data):
     card = vb.card(name)
     model = card.true_model(eps=0.0)
-    pe = _cached(name)
+    pe = _cached(name, compiled)
+    assert pe.compiled == compiled
     n, m = model.n_state, model.n_action
     fl = st.floats(-3.0, 3.0, allow_nan=False, allow_subnormal=False)
     s = [data.draw(fl) for _ in range(n)]
@@ -97,10 +99,10 @@ def test_enclosure_contains_exact_value(name, data):
 _CACHE: dict = {}
 
 
-def _cached(name):
-    if name not in _CACHE:
-        _CACHE[name] = PointEnclosure(vb.card(name).true_model(eps=0.0))
-    return _CACHE[name]
+def _cached(name, compiled):
+    if (name, compiled) not in _CACHE:
+        _CACHE[name, compiled] = PointEnclosure(vb.card(name).true_model(eps=0.0), compiled=compiled)
+    return _CACHE[name, compiled]
 
 
 def test_exotic_functions_are_enclosed():
@@ -109,6 +111,7 @@ def test_exotic_functions_are_enclosed():
              "log(x**2 + 1.1) + sin(3.14159*x)**2 + cos(y)**4 - 7/x"]
     model = SymbolicModel(names, ["u"], [exprs[0] + " + u", exprs[1]], eps=0.0)
     pe = PointEnclosure(model)
+    assert not pe.compiled      # sqrt, tanh, log, abs, min, max: the interpreters
     rng = np.random.default_rng(3)
     for _ in range(200):
         s = rng.uniform(-2, 2, 2)
@@ -140,9 +143,11 @@ def test_naive_evaluation_would_be_caught():
     assert misses > 50
 
 
-def test_eps_and_clip_are_applied():
+@pytest.mark.parametrize("compiled", [True, False])
+def test_eps_and_clip_are_applied(compiled):
     model = SymbolicModel(["x"], ["u"], ["x + u"], eps=0.25)
-    pe = PointEnclosure(model, state_clip=(np.array([-1.0]), np.array([1.0])))
+    pe = PointEnclosure(model, state_clip=(np.array([-1.0]), np.array([1.0])), compiled=compiled)
+    assert pe.compiled == compiled
     lo, hi = pe([0.5], [0.5])
     assert lo[0] <= 0.75 and hi[0] == 1.0 and lo[0] > 0.74
     lo, hi = pe([0.0], [0.1])
@@ -151,9 +156,10 @@ def test_eps_and_clip_are_applied():
     assert blo[0, 0] <= -0.15 and bhi[0, 0] >= 0.35
 
 
-def test_division_by_interval_with_zero_gives_no_information():
+@pytest.mark.parametrize("compiled", [True, False])
+def test_division_by_interval_with_zero_gives_no_information(compiled):
     model = SymbolicModel(["x"], ["u"], ["1/x + u"], eps=0.0)
-    pe = PointEnclosure(model)
+    pe = PointEnclosure(model, compiled=compiled)
     lo, hi = pe([0.0], [0.0])
     assert lo[0] == -np.inf and hi[0] == np.inf
     blo, bhi = pe.batch(np.zeros((1, 1)), np.zeros((1, 1)))

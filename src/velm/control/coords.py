@@ -18,6 +18,7 @@ from fractions import Fraction
 
 import numpy as np
 import sympy
+from numba import njit
 
 from velm.expr import symbol
 from velm.rounding import ETA_FLOOR, down, enclose_rational, gamma, next_down, next_up, up, up_factor
@@ -62,28 +63,39 @@ def interval_matvec(M: np.ndarray, Mr: np.ndarray, lo: np.ndarray, hi: np.ndarra
     return next_down(centre - rad), next_up(centre + rad)
 
 
-def interval_matvec_point(T: list[list[float]], lo: list[float], hi: list[float]) -> tuple[list[float], list[float]]:
-    """Scalar (pure Python) form of :func:`interval_matvec` for one vector and an exact matrix T (lists, Mr = 0);
-    the same bound, its radius ``|T| r + gamma(n) |T| |m|`` a shorter chain than the one allowed for."""
-    n = len(lo)
-    g = gamma(n)
-    factor = up_factor(_radius_chain(n))
-    m = [a / 2 + b / 2 for a, b in zip(lo, hi)]
-    r = [max(b - c, c - a) for a, b, c in zip(lo, hi, m)]
-    am = [abs(c) for c in m]
-    out_lo, out_hi = [], []
-    for row in T:
+def interval_matvec_point(T: np.ndarray | list, lo: list[float], hi: list[float]) -> tuple[list[float], list[float]]:
+    """One vector's form of :func:`interval_matvec` for an exact matrix T (Mr = 0), as lists (the shield's per-step
+    path, compiled); the same bound, its radius ``|T| r + gamma(n) |T| |m|`` a shorter chain than the one
+    allowed for."""
+    T = np.ascontiguousarray(T, dtype=float)
+    n = T.shape[1]
+    g, factor = gamma(n), up_factor(_radius_chain(n))
+    out_lo, out_hi = _matvec_point(T, np.array(lo, dtype=float), np.array(hi, dtype=float), g, factor, ETA_FLOOR)
+    return out_lo.tolist(), out_hi.tolist()
+
+
+@njit(cache=True)
+def _matvec_point(T, lo, hi, g, factor, eta):
+    """The loop of :func:`interval_matvec_point`: centre m, half-width r >= the exact one, each row's centre
+    ``T m`` and radius ``up((|T| r + g |T| |m|) factor + eta)``, the ends one more double outward."""
+    rows, n = T.shape
+    out_lo = np.empty(rows)
+    out_hi = np.empty(rows)
+    for i in range(rows):
         c = 0.0
         rad = 0.0
         mag = 0.0
-        for t, mk, rk, ak in zip(row, m, r, am):
+        for k in range(n):
+            mk = lo[k] / 2 + hi[k] / 2
+            rk = max(hi[k] - mk, mk - lo[k])
+            t = T[i, k]
             c += t * mk
             at = abs(t)
             rad += at * rk
-            mag += at * ak
-        rad = up((rad + g * mag) * factor + ETA_FLOOR)
-        out_lo.append(down(c - rad))
-        out_hi.append(up(c + rad))
+            mag += at * abs(mk)
+        rad = np.nextafter((rad + g * mag) * factor + eta, np.inf)
+        out_lo[i] = np.nextafter(c - rad, -np.inf)
+        out_hi[i] = np.nextafter(c + rad, np.inf)
     return out_lo, out_hi
 
 

@@ -18,12 +18,12 @@ point lies inside the result; the rule of each operation, with the assumptions o
   (the 60-digit error is far below one ulp).
 - F = f + [-eps, eps]: ``down(lo - eps)``, ``up(hi + eps)``; a NaN bound becomes the whole line.
 
-Why not the reach engine's compiled :class:`velm.reach.program.Program`: the shield runs one point per step and
-must stay within tens of microseconds. The reach program runs on numpy :class:`velm.interval.Interval` objects
-(``run_interval``), which for a single point costs 17-30x more than this scalar interpreter (measured on the
-pendulum, obstacle, cartpole and lalo models), and its op set (+ - * /, integer powers, sin, cos, exp) lacks the
-``sqrt``, ``tanh``, ``log``, ``abs``, ``min`` and ``max`` that a shielded model may contain. What the two share is
-the rounding core: every enclosure rule here is written with :mod:`velm.rounding`'s helpers.
+Two evaluators, one set of rules. Where the model uses only the reach program's ops (+ - * /, integer powers,
+sin, cos, exp: every model the verifier can verify), the enclosure runs the reach engine's own compiled interval
+kernel, :func:`velm.reach.jit.run_interval_program`, on the point (about 5 µs per state on the cartpole model,
+against 18 µs for the scalar interpreter; ``velm bench shield``). The scalar and vector interpreters here are
+kept for the ``sqrt``, ``tanh``, ``log``, ``abs``, ``min`` and ``max`` that a shielded model may also contain,
+and for ``compiled=False``. Both are written with :mod:`velm.rounding`'s helpers and tested against arb.
 """
 
 from __future__ import annotations
@@ -36,6 +36,8 @@ import numpy as np
 import sympy
 
 from velm.errors import ExpressionError
+from velm.reach import jit
+from velm.reach.program import compile_program
 from velm.rounding import (TRIG_MAX, down, enclose_rational, libm_hi, libm_lo, next_down, next_up, up, widen_hi,
                            widen_lo)
 
@@ -401,8 +403,12 @@ class PointEnclosure:
     monotone, so clipping the bounds is exact).
     """
 
-    def __init__(self, model, state_clip: tuple[np.ndarray, np.ndarray] | None = None):
+    def __init__(self, model, state_clip: tuple[np.ndarray, np.ndarray] | None = None, *, compiled: bool = True):
+        """``compiled``: run the reach engine's compiled interval kernel where the model's ops allow it."""
         self.n_state, self.n_action = model.n_state, model.n_action
+        self._kernel = _reach_kernel(model) if compiled else None
+        n = self.n_state
+        self._rows, self._cols = np.arange(n, dtype=np.int64), np.zeros(n, dtype=np.int64)
         self._prog = _Program(list(model.exprs), list(model.symbols))
         self.eps = [float(e) for e in model.eps]
         self._eps_arr = np.asarray(model.eps, dtype=float)
@@ -433,8 +439,23 @@ class PointEnclosure:
     def n_instructions(self) -> int:
         return len(self._scalar_code)
 
+    @property
+    def compiled(self) -> bool:
+        """Whether the reach engine's compiled kernel evaluates the enclosure."""
+        return self._kernel is not None
+
+    def _run_kernel(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """f on the points X (B, n_in) as degenerate boxes, by the reach engine's interval kernel."""
+        B = X.shape[0]
+        Jlo, Jhi = np.empty((B, self.n_state, 1)), np.empty((B, self.n_state, 1))
+        jit.run_interval_program(*self._kernel, X, X, self._rows, self._cols, Jlo, Jhi)
+        return Jlo[:, :, 0], Jhi[:, :, 0]
+
     def enclose_f(self, s: Sequence[float], a: Sequence[float]) -> tuple[list[float], list[float]]:
         """Sound bounds of f(s, a) (without eps) at one point, as two lists."""
+        if self._kernel is not None:
+            flo, fhi = self._run_kernel(np.array([[*s, *a]], dtype=float))
+            return flo[0].tolist(), fhi[0].tolist()
         L = list(self._L0)
         U = list(self._U0)
         vals = [*map(float, s), *map(float, a)]
@@ -466,6 +487,23 @@ class PointEnclosure:
         """Sound bounds (lo, hi), each (B, n), of F(S[k], A[k]) for a batch."""
         S = np.asarray(S, dtype=float)
         A = np.asarray(A, dtype=float)
+        if self._kernel is not None:
+            flo, fhi = self._run_kernel(np.ascontiguousarray(np.concatenate([S, A], axis=1)))
+        else:
+            flo, fhi = self._vector_f(S, A)
+        eps = self._eps_arr
+        with np.errstate(invalid="ignore"):
+            lo = np.where(eps > 0, next_down(flo - eps), flo)
+            hi = np.where(eps > 0, next_up(fhi + eps), fhi)
+        lo = np.where(np.isnan(lo), -np.inf, lo)
+        hi = np.where(np.isnan(hi), np.inf, hi)
+        if self.clip is not None:
+            lo = np.clip(lo, *self.clip)
+            hi = np.clip(hi, *self.clip)
+        return lo, hi
+
+    def _vector_f(self, S: np.ndarray, A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """f on a batch by the vector interpreter."""
         B = S.shape[0]
         L: list = [None] * self._prog.n_regs
         U: list = [None] * self._prog.n_regs
@@ -477,15 +515,12 @@ class PointEnclosure:
             L[r], U[r] = np.full(B, self._L0[r]), np.full(B, self._U0[r])
         for op, dest, args in self._scalar_code:
             L[dest], U[dest] = _vector_step(op, args, L, U)
-        flo = np.stack([L[r] for r in self._outputs], axis=-1)
-        fhi = np.stack([U[r] for r in self._outputs], axis=-1)
-        eps = self._eps_arr
-        with np.errstate(invalid="ignore"):
-            lo = np.where(eps > 0, next_down(flo - eps), flo)
-            hi = np.where(eps > 0, next_up(fhi + eps), fhi)
-        lo = np.where(np.isnan(lo), -np.inf, lo)
-        hi = np.where(np.isnan(hi), np.inf, hi)
-        if self.clip is not None:
-            lo = np.clip(lo, *self.clip)
-            hi = np.clip(hi, *self.clip)
-        return lo, hi
+        return np.stack([L[r] for r in self._outputs], axis=-1), np.stack([U[r] for r in self._outputs], axis=-1)
+
+
+def _reach_kernel(model) -> tuple | None:
+    """The encoded reach program of the model's expressions, or None where it uses an op the program lacks."""
+    try:
+        return jit.encode_program(compile_program(list(model.exprs), list(model.symbols)))
+    except ExpressionError:
+        return None

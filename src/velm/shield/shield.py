@@ -108,13 +108,13 @@ class _Tube:
         self.ident = coords.identity
         self.T = coords.T
         self.Tr = np.zeros_like(self.T)
-        self.Tl = self.T.tolist()
+        self.Tc = np.ascontiguousarray(self.T, dtype=float)
         self.controller_z = verified.controller_z
         self.Kz, self.bz = self.controller_z.K, self.controller_z.b
 
     def z_point(self, lo: list, hi: list) -> tuple[list, list]:
         """Sound enclosure of T [lo, hi] (pure Python)."""
-        return (lo, hi) if self.ident else interval_matvec_point(self.Tl, lo, hi)
+        return (lo, hi) if self.ident else interval_matvec_point(self.Tc, lo, hi)
 
     def z_batch(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return (lo, hi) if self.ident else interval_matvec(self.T, self.Tr, lo, hi)
@@ -243,7 +243,7 @@ class Shield:
             elif k == prefer and known is not None:
                 zlo, zhi = known
             else:
-                zlo, zhi = interval_matvec_point(tb.Tl, lo, hi)
+                zlo, zhi = interval_matvec_point(tb.Tc, lo, hi)
             if not tb.in_hull(j - 1, zlo, zhi):
                 continue
             if tb.ident:
