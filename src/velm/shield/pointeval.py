@@ -20,10 +20,11 @@ point lies inside the result; the rule of each operation, with the assumptions o
 
 Two evaluators, one set of rules. Where the model uses only the reach program's ops (+ - * /, integer powers,
 sin, cos, exp: every model the verifier can verify), the enclosure runs the reach engine's own compiled interval
-kernel, :func:`velm.reach.jit.run_interval_program`, on the point (about 5 µs per state on the cartpole model,
-against 18 µs for the scalar interpreter; ``velm bench shield``). The scalar and vector interpreters here are
-kept for the ``sqrt``, ``tanh``, ``log``, ``abs``, ``min`` and ``max`` that a shielded model may also contain,
-and for ``compiled=False``. Both are written with :mod:`velm.rounding`'s helpers and tested against arb.
+kernel, :func:`velm.reach.jit.run_interval_program`, on the point, once the program is long enough for the
+kernel to be the faster one (``COMPILED_FROM``: cartpole's 31 operations take 6 µs per state against 16 µs
+in the scalar interpreter; obstacle's 8 take 5 µs in the interpreter, 6 in the kernel). The scalar and vector
+interpreters here are kept for short programs and for the ``sqrt``, ``tanh``, ``log``, ``abs``, ``min`` and
+``max`` that a shielded model may also contain. Both are written with :mod:`velm.rounding`'s helpers and tested against arb.
 """
 
 from __future__ import annotations
@@ -44,6 +45,9 @@ from velm.rounding import (TRIG_MAX, down, enclose_rational, libm_hi, libm_lo, n
 __all__ = ["PointEnclosure"]
 
 _INF = math.inf
+#: from this many operations on, the compiled kernel is the faster evaluator of one point (its call costs about
+#: 5 µs, the interpreter about 0.35 µs per operation: measured on the ten benchmarks' models)
+COMPILED_FROM = 16
 #: from this argument width on, sin and cos get [-1, 1] directly (the Lipschitz bound v +- width is no tighter
 #: beyond width 2; either bound is sound)
 _TRIG_FULL_WIDTH = 6.0
@@ -403,10 +407,12 @@ class PointEnclosure:
     monotone, so clipping the bounds is exact).
     """
 
-    def __init__(self, model, state_clip: tuple[np.ndarray, np.ndarray] | None = None, *, compiled: bool = True):
-        """``compiled``: run the reach engine's compiled interval kernel where the model's ops allow it."""
+    def __init__(self, model, state_clip: tuple[np.ndarray, np.ndarray] | None = None, *,
+                 compiled: bool | None = None):
+        """``compiled``: run the reach engine's compiled interval kernel where the model's ops allow it (True),
+        never (False), or where it is also the faster one: programs of at least ``COMPILED_FROM`` operations
+        (None)."""
         self.n_state, self.n_action = model.n_state, model.n_action
-        self._kernel = _reach_kernel(model) if compiled else None
         n = self.n_state
         self._rows, self._cols = np.arange(n, dtype=np.int64), np.zeros(n, dtype=np.int64)
         self._prog = _Program(list(model.exprs), list(model.symbols))
@@ -432,6 +438,8 @@ class PointEnclosure:
             else:
                 self._scalar_code.append((op, dest, tuple(args)))
         self._kernels = [_scalar_kernel(op, dest, args) for op, dest, args in self._scalar_code]
+        wanted = compiled if compiled is not None else len(self._scalar_code) >= COMPILED_FROM
+        self._kernel = _reach_kernel(model) if wanted else None
         self._outputs = self._prog.outputs
         self._n_in = self._prog.n_inputs
 
