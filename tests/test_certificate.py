@@ -28,8 +28,10 @@ def _obstacle_lqr(card, model):
 
 
 CASES = {   # benchmark -> (policy maker, distill config or None, what it exercises)
-    "pendulum": (heuristic_policy, None, "sin in the model, splitting"),
-    "acc": (heuristic_policy, None, "modal coordinates, eps > 0 from the noise"),
+    # B_0 = X_0 (no widening) for these two: the initial claim is then tight to one ulp
+    "pendulum": (heuristic_policy, DistillConfig(widen=()), "sin in the model, splitting"),
+    "acc": (heuristic_policy, DistillConfig.for_benchmark("acc", widen=()),
+            "modal coordinates, eps > 0 from the noise"),
     "obstacle": (_obstacle_lqr, DistillConfig(max_iters=10), "modal coordinates with a state clip"),
     "road_2d": (heuristic_policy, None, "state clip in the original coordinates, a polynomial formula"),
     "cartpole_move": (heuristic_policy, None, "a rational model (division, cos, sin)"),
@@ -67,6 +69,9 @@ def test_the_cases_cover_modal_coordinates_clipping_and_noise(certificates):
     assert not ob["coordinates"]["identity"] and ob["state_clip"] is not None
     assert "clip" in {c["id"] for c in ob["claims"]}
     assert certificates["road_2d"]["coordinates"]["identity"] and certificates["road_2d"]["state_clip"] is not None
+    widened = [name for name, c in certificates.items() if c["boxes"][0] != c["initial_box"] and
+               c["coordinates"]["identity"]]
+    assert widened, "no certificate with a B_0 widened beyond X_0"
 
 
 def _failing(cert: dict) -> tuple[str, str]:

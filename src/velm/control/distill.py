@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -87,6 +88,11 @@ class DistillConfig:
     switch_checks: int = 6                            # switched candidates checked in other coordinates
     switch_refine: int = 3                            # bisection steps toward a later switch time
     refine_verified_ls: bool = False                  # run the search even when theta_LS itself verifies
+    # widened initial boxes (velm addition, docs/shield.md): the verified controller's boxes are swept again
+    # from B_0 = X_0 widened by f times the spread of pi_NN's model rollouts, for f in these fractions (largest
+    # first); the largest that verifies is kept, so that the shield's tube has room around the network's path
+    # (a point X_0 otherwise gives a tube of width ~eps). () keeps B_0 = X_0.
+    widen: tuple[float, ...] = (0.2, 0.1, 0.05, 0.02, 0.01, 0.005, 0.002)
 
     def __post_init__(self) -> None:
         if self.directions < 1 or not (1 <= self.top_b <= self.directions):
@@ -96,6 +102,8 @@ class DistillConfig:
                 raise ConfigError(f"distillation {name} must be positive, got {getattr(self, name)}")
         if self.switch_checks < 0 or self.switch_refine < 0 or any(not 0.0 < f <= 1.0 for f in self.switch_fractions):
             raise ConfigError("switch_checks and switch_refine must be >= 0 and switch_fractions in (0, 1]")
+        if any(not (0.0 < f and math.isfinite(f)) for f in self.widen):
+            raise ConfigError(f"widen fractions must be positive and finite, got {list(self.widen)}")
         if self.anchor_checks < 0 or any(not 0.0 < w <= 1.0 for w in self.blend_ws) or \
                 any(not r > 0 for r in self.anchor_r) or any(not q > 0 for q in self.anchor_damping):
             raise ConfigError("anchor_checks must be >= 0, blend_ws in (0, 1], anchor_r and anchor_damping positive")
@@ -364,11 +372,13 @@ class _Problem:
                                   self.high, self.noise, self.state_clip)
         self.pi_final = states[-1].mean(axis=0)
         cfg = self.cfg
+        spread = states.reshape(-1, states.shape[-1]).std(axis=0)
+        self.spread = np.maximum(spread, 1e-3 * np.maximum(np.abs(states).max(axis=(0, 1)), 1e-3))
+        if not np.all(np.isfinite(self.spread)):
+            self.spread = np.zeros_like(self.spread)   # a diverging rollout: no widening
         if cfg.ls_copies > 0 and cfg.ls_jitter > 0:
-            spread = states.reshape(-1, states.shape[-1]).std(axis=0)
-            spread = np.maximum(spread, 1e-3 * np.maximum(np.abs(states).max(axis=(0, 1)), 1e-3))
             base = np.repeat(states[:self.H], cfg.ls_copies, axis=1)
-            jittered = base + self.rng.normal(size=base.shape) * (cfg.ls_jitter * spread)
+            jittered = base + self.rng.normal(size=base.shape) * (cfg.ls_jitter * self.spread)
             states = np.concatenate([states[:self.H], jittered], axis=1)
             actions = self.pi_clipped(states)
         return ridge_init(states, actions, cfg.ridge)
@@ -457,6 +467,22 @@ class _Problem:
             if best[0].loss[0] == 0.0:
                 break
         return best
+
+    def widen(self, best: "Candidate") -> tuple["Candidate", float]:
+        """The verified candidate with its boxes swept from the largest B_0 = X_0 + f * spread * [-1, 1]
+        (f in ``cfg.widen``) that still verifies, and that f (0.0: none did, the boxes are kept). The controller
+        is unchanged; a larger B_0 only strengthens what is proven (every state of B_0, so of X_0, stays in
+        the tube), and the final re-check of :func:`approximate` checks the kept boxes again."""
+        if not np.any(self.spread > 0):
+            return best, 0.0
+        for f in sorted(self.cfg.widen, reverse=True):
+            box = self.init_box + np.outer(f * self.spread, [-1.0, 1.0])
+            sets = inductive_sweep(self.model, best.K[None], best.b[None], self.low, self.high, box, self.spec,
+                                   self.reach_kw, best.coords, stop_at_violation=True)
+            self.reach_calls += sets.reach_calls
+            if float(sets.loss[0]) == 0.0:
+                return replace(best, boxes=sets.boxes[0].copy(), step_loss=sets.step_loss[0].copy()), f
+        return best, 0.0
 
     def safe_prefix(self, sets: InductiveSets, coords: Coordinates) -> int:
         """How many boxes after B_0 of a (possibly stopped) single sweep are safe: boxes 1..v have loss 0."""
@@ -843,6 +869,10 @@ def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any,
         return SynthesisFailure(reason, TimeVaryingLinear(K, b, low, high), last_safety, history, seconds,
                                 prob.reach_calls, iterations, start_label, start_stats, clock.tripped)
 
+    best, widened = prob.widen(best) if cfg.widen else (best, 0.0)
+    start_stats["widened"] = widened
+    if widened:
+        log.info("B_0 widened by %g times the spread of the network's rollouts", widened)
     ctrl = TimeVaryingLinear(best.K, best.b, low, high)
     coords = best.coords
     ctrl_z = TimeVaryingLinear(coords.gains(best.K), best.b, low, high)

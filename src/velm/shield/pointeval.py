@@ -24,7 +24,8 @@ kernel, :func:`velm.reach.jit.run_interval_program`, on the point, once the prog
 kernel to be the faster one (``COMPILED_FROM``: cartpole's 31 operations take 6 µs per state against 16 µs
 in the scalar interpreter; obstacle's 8 take 5 µs in the interpreter, 6 in the kernel). The scalar and vector
 interpreters here are kept for short programs and for the ``sqrt``, ``tanh``, ``log``, ``abs``, ``min`` and
-``max`` that a shielded model may also contain. Both are written with :mod:`velm.rounding`'s helpers and tested against arb.
+``max`` that a shielded model may also contain. Both are written with :mod:`velm.rounding`'s helpers and
+tested against arb.
 """
 
 from __future__ import annotations

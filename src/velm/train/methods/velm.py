@@ -150,7 +150,7 @@ class Velm(Method):
             self.add_tube(result, epoch)
             row.update({"verification": Verification.VERIFIED, "verify_iterations": result.iterations,
                         "reach_calls": result.reach_calls, "imitation_loss": result.imitation_loss,
-                        "start": result.start})
+                        "start": result.start, "b0_widened": result.start_stats.get("widened", 0.0)})
         elif self.tubes:
             # every kept tube is inductive for the current model (re-checked whenever the model changed)
             row.update({"verification": Verification.REUSED, "verify_iterations": "", "start": "earlier tube",
