@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from velm.errors import ConfigError
+from velm.experiments.epoch_table import goal_lines, verification_lines, verification_rows
 
 __all__ = ["report", "episode_index_problems", "PAPER_TABLE1", "PAPER_TABLE2"]
 
@@ -310,6 +311,10 @@ def report(path: str | Path) -> Path:
             elif o != m:
                 parts.append(f"{o} had 0")
         lines.append("- " + "; ".join(parts))
+    velm_cells = {b: by_m["velm"] for b, by_m in groups.items() if by_m.get("velm")}
+    if velm_cells:
+        lines += goal_lines({b: [c.summary for c in cs] for b, cs in velm_cells.items()}, PAPER_TABLE1,
+                            ARTIFACT_RETURNS)
     lines += ["", "## Results: return and safety", "",
               "| benchmark | method | seeds | final return | artifact return | unsafe (random phase) | "
               "unsafe (after epoch 0) | unsafe (total) | intervention rate | outside F |",
@@ -325,6 +330,8 @@ def report(path: str | Path) -> Path:
     for r in rows:
         lines.append(f"| {r['benchmark']} | {r['method']} | {r['verified_epochs']} | {r['failed_epochs']} | "
                      f"{r['model_s']} | {r['network_s']} | {r['shield_s']} |")
+    if velm_cells:
+        lines += [""] + verification_lines(verification_rows(velm_cells))
     lines += ["", "## Table 1: shield intervention rate (measured here vs the paper)", "",
               "Intervention: the played action differs from the policy's proposal, over the shielded real steps. "
               "µs/step: mean wall time inside the shield per shielded real step (velm: the verified "
