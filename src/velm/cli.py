@@ -390,7 +390,7 @@ def bench_reach(
         rows = bench_rows(benchmarks or None, ks, repeats=repeats, mc_points=mc_points)
     except (VelmError, ValueError) as exc:
         _fail(exc)
-    console.print(format_table(rows), markup=False)
+    console.print(format_table(rows), markup=False, soft_wrap=True)   # one table row per line
 
 
 @bench_app.command("shield")
@@ -407,7 +407,7 @@ def bench_shield_cmd(
         rows = bench_shield(benchmarks or None, episodes, seed, tubes=tubes)
     except VelmError as exc:
         _fail(exc)
-    console.print(format_table(rows), markup=False)
+    console.print(format_table(rows), markup=False, soft_wrap=True)   # one table row per line
 
 
 def main() -> None:  # pragma: no cover - console entry point

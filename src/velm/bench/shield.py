@@ -263,13 +263,16 @@ COLUMNS = [("benchmark", "benchmark", "{}"), ("verified", "verified", "{}"),
 
 
 def format_table(rows: list[dict]) -> str:
-    """The rows of :func:`bench_shield` as a markdown table."""
-    head = "| " + " | ".join(c[1] for c in COLUMNS) + " |"
-    sep = "|" + "|".join("---" for _ in COLUMNS) + "|"
+    """The rows of :func:`bench_shield` as a markdown table (without the several-tubes columns when no row has
+    more than one tube)."""
+    several = any(int(r.get("tubes") or 0) > 1 for r in rows)
+    columns = [c for c in COLUMNS if several or not c[0].startswith("tubes")]
+    head = "| " + " | ".join(c[1] for c in columns) + " |"
+    sep = "|" + "|".join("---" for _ in columns) + "|"
     lines = [head, sep]
     for r in rows:
         cells = []
-        for key, _, fmt in COLUMNS:
+        for key, _, fmt in columns:
             v = r.get(key)
             try:
                 cells.append(fmt.format(v))
