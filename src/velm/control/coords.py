@@ -21,7 +21,7 @@ import sympy
 from numba import njit
 
 from velm.expr import symbol
-from velm.rounding import ETA_FLOOR, down, enclose_rational, gamma, next_down, next_up, up, up_factor
+from velm.rounding import ETA_FLOOR, enclose_rational, gamma, next_down, next_up, up_factor
 from velm.reach.compiled import ExactJacobian
 
 __all__ = ["Coordinates", "identity_coordinates", "modal_coordinates", "interval_matvec", "interval_matvec_point",
