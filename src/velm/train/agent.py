@@ -78,10 +78,11 @@ def _attach_logger(ctx, agent) -> None:
         ctx.tb.attach(agent)
         return
 
+    # one folder per process that trains the agent (the first run, then each resume)
     k = 0
-    while (ctx.rd.path / "sac_log" / f"session_{k}").exists():
+    while (ctx.rd.path / "sac_log" / f"process_{k}").exists():
         k += 1
-    agent.set_logger(configure(str(ctx.rd.path / "sac_log" / f"session_{k}"), ["csv"]))
+    agent.set_logger(configure(str(ctx.rd.path / "sac_log" / f"process_{k}"), ["csv"]))
 
 
 def new_sac(ctx, env: Any):
