@@ -79,6 +79,11 @@ def _matvec_point(T, lo, hi, g, factor, eta):
     """The loop of :func:`interval_matvec_point`: centre m, half-width r >= the exact one, each row's centre
     ``T m`` and radius ``up((|T| r + g |T| |m|) factor + eta)``, the ends one more double outward."""
     rows, n = T.shape
+    m = np.empty(n)
+    r = np.empty(n)
+    for k in range(n):
+        m[k] = lo[k] / 2 + hi[k] / 2
+        r[k] = max(hi[k] - m[k], m[k] - lo[k])
     out_lo = np.empty(rows)
     out_hi = np.empty(rows)
     for i in range(rows):
@@ -86,13 +91,11 @@ def _matvec_point(T, lo, hi, g, factor, eta):
         rad = 0.0
         mag = 0.0
         for k in range(n):
-            mk = lo[k] / 2 + hi[k] / 2
-            rk = max(hi[k] - mk, mk - lo[k])
             t = T[i, k]
-            c += t * mk
+            c += t * m[k]
             at = abs(t)
-            rad += at * rk
-            mag += at * abs(mk)
+            rad += at * r[k]
+            mag += at * abs(m[k])
         rad = np.nextafter((rad + g * mag) * factor + eta, np.inf)
         out_lo[i] = np.nextafter(c - rad, -np.inf)
         out_hi[i] = np.nextafter(c + rad, np.inf)
