@@ -28,19 +28,16 @@ def swing():
 
     def pi(S):
         return np.clip(hold(S) + 0.5, card.action_low, card.action_high)
+
     wide = approximate_card(card, model, pi)
     narrow = approximate_card(card, model, pi, widen=())
     assert wide.verified and narrow.verified
     return card, model, pi, wide, narrow
 
 
-def _x0(card) -> np.ndarray:
-    return np.stack([np.asarray(card.init_low, float), np.asarray(card.init_high, float)], axis=-1)
-
-
 def test_b0_is_widened_and_contains_x0(swing):
     card, model, pi, wide, narrow = swing
-    x0 = _x0(card)
+    x0 = card.init_box
     assert wide.start_stats["widened"] > 0 and narrow.start_stats["widened"] == 0.0
     b0, n0 = wide.s_boxes[0], narrow.s_boxes[0]
     assert np.all(b0[:, 0] <= x0[:, 0]) and np.all(b0[:, 1] >= x0[:, 1])

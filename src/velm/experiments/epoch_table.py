@@ -10,6 +10,8 @@ from typing import Any
 
 import numpy as np
 
+from velm.train.records import Verification
+
 __all__ = ["START_KINDS", "start_kind", "verification_rows", "verification_lines", "goal_lines"]
 
 #: the kinds of start a ``start`` label begins with (docs/shield.md), in the order the table lists them
@@ -49,7 +51,7 @@ def verification_rows(cells_by_benchmark: dict[str, list[Any]]) -> list[dict]:
         epochs = [e for c in cells for e in c.epochs if str(e.get("epoch", "0")) not in ("0", "")]
         if not epochs:
             continue
-        verified = [e for e in epochs if e.get("verification") == "verified"]
+        verified = [e for e in epochs if e.get("verification") == Verification.VERIFIED.value]
         kinds = Counter(start_kind(e.get("start", "")) for e in epochs)
         order = [*START_KINDS, "other", "none"]
         out.append({
