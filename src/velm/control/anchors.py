@@ -161,6 +161,8 @@ def time_switched(K_ls: np.ndarray, b_ls: np.ndarray, Ka: np.ndarray, ba: np.nda
 
 def anchor_label(info: dict) -> str:
     """A short, comma-free description of an anchor (for ``start`` and epochs.csv)."""
+    if "earlier" in info:
+        return f"earlier controller of epoch {info['earlier']}"
     point = " ".join(f"{x:.3g}" for x in info["point"])
     return f"LQR r={info['r']:g} rho={info['rho']:g} toward [{point}]"
 

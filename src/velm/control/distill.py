@@ -29,7 +29,7 @@ import math
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -42,7 +42,7 @@ from velm.control.policy import as_batch_policy, rollout
 from velm.errors import ConfigError, VerificationFailed
 from velm.reach.options import ReachOptions
 
-__all__ = ["DistillConfig", "VerifiedController", "SynthesisFailure", "approximate", "approximate_card",
+__all__ = ["DistillConfig", "VerifiedController", "SynthesisFailure", "Prior", "approximate", "approximate_card",
            "ridge_init"]
 
 log = logging.getLogger(__name__)
@@ -250,6 +250,23 @@ class VerifiedController:
             raise ConfigError(f"a verified-controller file with a missing or malformed field: {exc!r}") from exc
 
 
+@dataclass(frozen=True)
+class Prior:
+    """A controller verified in an earlier epoch and still valid for the current model (a shield tube): an
+    extra anchor of the anchored start (docs/shield.md). Nothing about it is trusted: its blends, and the
+    controller itself, are verified like every other candidate."""
+
+    K: np.ndarray                  # (H, m, n)
+    b: np.ndarray                  # (H, m)
+    epoch: int
+    coords: Coordinates            # the coordinates its boxes verified in (tried for its blends)
+
+    @classmethod
+    def of(cls, verified: "VerifiedController", epoch: int) -> "Prior":
+        c = verified.controller
+        return cls(np.asarray(c.K, float), np.asarray(c.b, float), int(epoch), verified.coords)
+
+
 @dataclass
 class SynthesisFailure:
     """No controller could be verified within the caps. ``controller`` is the last candidate, NOT verified."""
@@ -340,8 +357,10 @@ def ridge_init(states: np.ndarray, actions: np.ndarray, ridge: float) -> tuple[n
 class _Problem:
     """Everything one evaluation of the losses of many candidates needs (fixed initial states and noise)."""
 
-    def __init__(self, model, pi, spec, init_box, horizon, low, high, cfg: DistillConfig, state_clip):
+    def __init__(self, model, pi, spec, init_box, horizon, low, high, cfg: DistillConfig, state_clip,
+                 priors: tuple = ()):
         self.model, self.pi, self.spec, self.cfg = model, pi, spec, cfg
+        self.priors = priors
         self.init_box = np.asarray(init_box, dtype=float)
         self.H = int(horizon)
         self.low = np.asarray(low, dtype=float)
@@ -545,6 +564,12 @@ class _Problem:
         if toward_network:
             points.append(self.pi_final)
         Ka, ba, infos = lqr_anchors(self.model, points, self.low, self.high, H, cfg.anchor_r, cfg.anchor_damping)
+        if self.priors:
+            # controllers verified in earlier epochs and still valid for this model (the shield's tubes): their
+            # blends with theta_LS follow the new network from a controller known to verify
+            Ka = np.concatenate([Ka, np.stack([p.K for p in self.priors])])
+            ba = np.concatenate([ba, np.stack([p.b for p in self.priors])])
+            infos = infos + [{"earlier": p.epoch, "source": -1} for p in self.priors]
         stats["anchors"] = len(infos)
         if not infos:
             return theta_ls, None, stats
@@ -571,7 +596,7 @@ class _Problem:
                             list(np.lexsort((LS, FL, proxy))))
         best_loss, best_i = np.inf, int(order[0])
         A_ls = closed_loop_matrix(self.model, K[0], b[0], self.init_box.mean(axis=1), self.low, self.high)
-        refs = (modal_coordinates(A_ls),)
+        refs = (modal_coordinates(A_ls), *(p.coords for p in self.priors[:1] if not p.coords.identity))
         to_check = [i for i in order if not (i == 0 and stats["checked"])][:cfg.anchor_checks]
         # the sweeps in the original coordinates of all candidates to check: ONE batched sweep
         pre = self._sweep(K[to_check], b[to_check], ident, stop_at_violation=True) if to_check else None
@@ -692,6 +717,8 @@ def _blend_label(label: tuple[int, float], infos: list[dict]) -> str:
     a, w = label
     if a < 0:
         return "least squares"
+    if w == 1.0 and "earlier" in infos[a]:
+        return anchor_label(infos[a])
     return f"anchor {anchor_label(infos[a])}" if w == 1.0 else f"blend w={w:g} with {anchor_label(infos[a])}"
 
 
@@ -745,9 +772,11 @@ def _unpack(theta: np.ndarray, H: int, m: int, n: int) -> tuple[np.ndarray, np.n
 
 def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any, high: Any, *,
                 config: DistillConfig | None = None,
-                state_clip: tuple[np.ndarray, np.ndarray] | None = None) -> VerifiedController | SynthesisFailure:
+                state_clip: tuple[np.ndarray, np.ndarray] | None = None,
+                priors: Sequence[Prior] = ()) -> VerifiedController | SynthesisFailure:
     """Distil ``policy`` (batch of states -> actions; a torch module or SB3 model is adapted) into a
-    time-varying linear controller verified safe on ``model`` (Algorithm 3)."""
+    time-varying linear controller verified safe on ``model`` (Algorithm 3). ``priors``: controllers verified
+    earlier on this model, extra anchors of the start (newest first)."""
     cfg = config or DistillConfig()
     clock = _Clock(cfg.max_seconds)
     n, m = model.n_state, model.n_action
@@ -759,7 +788,14 @@ def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any,
         raise ConfigError(f"initial box must have shape {(n, 2)} with lo <= hi, got {init_box.tolist()}")
     low = np.broadcast_to(np.asarray(low, float), (m,))
     high = np.broadcast_to(np.asarray(high, float), (m,))
-    prob = _Problem(model, as_batch_policy(policy, m), spec, init_box, H, low, high, cfg, state_clip)
+    priors = tuple(priors)
+    for p in priors:
+        if not isinstance(p, Prior) or np.shape(p.K) != (H, m, n) or np.shape(p.b) != (H, m) \
+                or not (np.all(np.isfinite(p.K)) and np.all(np.isfinite(p.b))):
+            raise ConfigError(f"a prior controller must be a velm.control.distill.Prior with finite K of shape "
+                              f"{(H, m, n)} and b of shape {(H, m)}")
+    prob = _Problem(model, as_batch_policy(policy, m), spec, init_box, H, low, high, cfg, state_clip,
+                    priors if cfg.anchors else ())
 
     K0, b0 = prob.ls_init()
     theta = _pack(K0, b0)
@@ -894,7 +930,7 @@ def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any,
 
 
 def approximate_card(card, model, policy: Any, *, config: DistillConfig | None = None,
-                     **overrides: Any) -> VerifiedController | SynthesisFailure:
+                     priors: Sequence[Prior] = (), **overrides: Any) -> VerifiedController | SynthesisFailure:
     """:func:`approximate` with the initial box, horizon, action bounds, formula and state clipping of a card."""
     cfg = config or DistillConfig.for_benchmark(card.name, **overrides)
     if config is not None and overrides:
@@ -904,4 +940,4 @@ def approximate_card(card, model, policy: Any, *, config: DistillConfig | None =
         clip = (np.asarray(card.state_clip_low, float), np.asarray(card.state_clip_high, float))
     init = np.stack([np.asarray(card.init_low, float), np.asarray(card.init_high, float)], axis=-1)
     return approximate(model, policy, card.spec_obj(), init, card.horizon, card.action_low, card.action_high,
-                       config=cfg, state_clip=clip)
+                       config=cfg, state_clip=clip, priors=priors)

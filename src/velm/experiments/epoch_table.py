@@ -15,7 +15,7 @@ from velm.train.records import Verification
 __all__ = ["START_KINDS", "start_kind", "verification_rows", "verification_lines", "goal_lines"]
 
 #: the kinds of start a ``start`` label begins with (docs/shield.md), in the order the table lists them
-START_KINDS = ("least squares", "time-switched", "blend", "anchor", "search", "earlier tube")
+START_KINDS = ("least squares", "time-switched", "blend", "anchor", "earlier controller", "search", "earlier tube")
 
 
 def start_kind(label: str) -> str:
@@ -69,7 +69,8 @@ def verification_lines(rows: list[dict]) -> list[str]:
     """The markdown section of :func:`verification_rows`."""
     lines = ["## velm per epoch: what verified and how much the network played", "",
              "Over the epochs after the random phase of all seeds (epochs.csv). starts: the kind of start that "
-             "verified (docs/shield.md; 'earlier tube': nothing verified, the kept tubes shielded the epoch; "
+             "verified (docs/shield.md; 'earlier controller': a kept tube's controller, verified again on the epoch's "
+             "model; 'earlier tube': nothing verified, the kept tubes shielded the epoch; "
              "'none': nothing verified and no tube was kept). imitation loss: mean over the verified epochs. "
              "B_0 widened: the fraction of the network's rollout spread kept (docs/shield.md step 6). network "
              "share: the share of shielded steps that played the network's own action.", "",

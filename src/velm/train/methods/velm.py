@@ -167,8 +167,10 @@ class Velm(Method):
     def add_tube(self, verified, epoch: int) -> None:
         """This epoch's controller becomes the first tube; the oldest beyond ``shield.max_tubes`` are dropped."""
         st, cap = self.state, self.ctx.cfg.shield.max_tubes
-        self.tubes = [verified, *self.tubes][:cap]
-        st.tube_epochs = [epoch, *st.tube_epochs][:cap]
+        # an earlier tube with the same controller is replaced (its re-verified boxes are this tube's)
+        keep = [k for k, v in enumerate(self.tubes) if not _same_controller(v, verified)]
+        self.tubes = [verified, *(self.tubes[k] for k in keep)][:cap]
+        st.tube_epochs = [epoch, *(st.tube_epochs[k] for k in keep)][:cap]
 
     def recheck_tubes(self, why: str) -> None:
         """Re-check every tube against ``self.model`` (one batched call) and drop those no longer valid."""
@@ -244,12 +246,14 @@ class Velm(Method):
 
     def distill(self, order: int):
         """Step 3: Algorithm 3 at Taylor order ``order``: a VerifiedController or a SynthesisFailure."""
-        from velm.control.distill import approximate_card
+        from velm.control.distill import Prior, approximate_card
 
         ctx = self.ctx
         base = ctx.cfg.distill
         config = replace(base, reach=replace(base.reach, order=order), seed=ctx.cfg.seed + ctx.state.epoch)
-        return approximate_card(ctx.card, self.model, ctx.agent, config=config)
+        # the kept tubes are valid for self.model (re-checked when it changed): extra anchors of the start
+        priors = [Prior.of(v, e) for v, e in zip(self.tubes, self.state.tube_epochs)]
+        return approximate_card(ctx.card, self.model, ctx.agent, config=config, priors=priors)
 
     def shielded_episodes(self) -> None:
         """Step 4: real episodes through the shield built on ``self.tubes``, from the next one not yet played
@@ -322,6 +326,11 @@ class Velm(Method):
             self.tubes = [VerifiedController.load(ctx.rd.path / "controllers" / f"epoch_{e}.json")
                           for e in st.tube_epochs]
             self.recheck_tubes("resume")
+
+
+def _same_controller(a, b) -> bool:
+    ca, cb = a.controller, b.controller
+    return np.array_equal(ca.K, cb.K) and np.array_equal(ca.b, cb.b)
 
 
 def _save_npz(path, arrays: dict) -> None:
