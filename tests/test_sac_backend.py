@@ -6,9 +6,11 @@ from __future__ import annotations
 import importlib.util
 import sys
 
+import numpy as np
 import pytest
 from train_faults_tools import killed_at_episode
 
+import velm
 from velm.errors import ConfigError
 from velm.train import apply_overrides, preset, train
 from velm.train.agent import sac_class
@@ -58,6 +60,13 @@ def test_an_sbx_run_checkpoints_its_jax_agent_and_resumes_to_the_uninterrupted_r
     whole = train("pendulum", "quick", seed=0, out=tmp_path / "whole", plots=False, **opts)
     agent = SAC.load(whole.path / "checkpoint" / "sac.zip")
     assert isinstance(agent, SAC) and agent.num_timesteps >= 400
+    # velm.load / velm eval load the run's agent with the class it was trained with
+    deployed = velm.load(whole.path)
+    assert isinstance(deployed.agent, SAC)
+    obs = np.asarray(deployed.card.init_box.mean(axis=1))
+    action, _ = deployed(obs, 0)
+    assert np.allclose(deployed.propose(obs), agent.predict(obs.astype(np.float32), deterministic=True)[0])
+    assert np.all(np.isfinite(action))
     with killed_at_episode(monkeypatch, 6):          # killed in epoch 1's shielded episodes (if it got there)
         train("pendulum", "quick", seed=0, out=tmp_path / "cut", plots=False, **opts)
     run_dir = next((tmp_path / "cut").iterdir())

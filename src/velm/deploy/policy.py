@@ -135,13 +135,18 @@ def load(run_dir: str | Path, *, epoch: int | None = None, shielded: bool | None
 
 
 def _load_agent(run: RunFiles) -> Any:
-    from stable_baselines3 import SAC
+    """The run's agent, loaded with the SAC class it was trained with (``sac.backend``: stable-baselines3's or
+    sbx-rl's; the latter needs the ``jax`` extra, and says so)."""
+    from velm.train.agent import sac_class
 
+    backend = run.config.sac.backend
+    SAC = sac_class(backend)
     path = run.agent_file
     try:
         return SAC.load(path, device="cpu")
-    except Exception as exc:  # stable-baselines3 and torch raise many kinds for an unreadable archive
-        raise RunDirectoryError(f"{path} is not a loadable stable-baselines3 SAC agent "
+    except Exception as exc:  # stable-baselines3, sbx, torch and JAX raise many kinds for an unreadable archive
+        what = "stable-baselines3" if backend == "sb3" else "sbx-rl (JAX)"
+        raise RunDirectoryError(f"{path} is not a loadable {what} SAC agent "
                                 f"({type(exc).__name__}: {exc})") from None
 
 
