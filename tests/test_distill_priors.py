@@ -15,8 +15,8 @@ from velm.control.distill import DistillConfig, Prior
 from velm.errors import ConfigError
 from velm.train.methods.velm import Velm
 
-#: no LQR anchors and no switched starts: only the fit, the search and the priors remain
-NO_ANCHORS = {"anchor_r": (), "switch_fractions": (), "max_iters": 2}
+#: no LQR or constant-action anchors and no switched starts: only the fit, the search and the priors remain
+NO_ANCHORS = {"anchor_r": (), "constant_anchors": False, "switch_fractions": (), "max_iters": 2}
 
 
 @pytest.fixture(scope="module")

@@ -4,7 +4,8 @@ A partly trained pi_NN gives a least-squares controller theta_LS that is often u
 with the artifact's small step rarely repairs it within a few iterations. This module supplies other starting
 points for the same search: the LQR gains of the model's linearisation at an equilibrium (joint fixed point
 (s*, u*) of the model near an operating point) for a geometric range of control weights R = r * I (small r:
-aggressive feedback, which noise needs), and the blends theta_w = (1 - w) theta_LS + w theta_anchor.
+aggressive feedback, which noise needs), open-loop constant actions (the centre and the bounds of the action
+box), and the blends theta_w = (1 - w) theta_LS + w theta_anchor.
 
 Nothing here is trusted: every candidate is verified by the caller (flowpipe, then inductive boxes).
 """
@@ -20,7 +21,7 @@ import scipy.optimize
 from velm.control.lqr import dlqr, linearise
 from velm.errors import ConfigError
 
-__all__ = ["fixed_point", "lqr_anchors", "blend", "time_switched", "switch_times", "anchor_label"]
+__all__ = ["fixed_point", "lqr_anchors", "constant_anchors", "blend", "time_switched", "switch_times", "anchor_label"]
 
 log = logging.getLogger(__name__)
 
@@ -117,6 +118,26 @@ def lqr_anchors(model: Any, points: Sequence[np.ndarray], low: np.ndarray, high:
     return np.stack(Ks), np.stack(bs), infos
 
 
+def constant_anchors(low: np.ndarray, high: np.ndarray, horizon: int, n_state: int
+                     ) -> tuple[np.ndarray, np.ndarray, list[dict]]:
+    """Open-loop anchors a_t = c: c the centre of the action box, and for each action k, c with action k at its
+    low and at its high bound (the others at the centre); actions with an infinite bound are left out of that.
+    Returns K (P, H, m, n) (zeros), b (P, H, m) and an info dict per anchor, like :func:`lqr_anchors`."""
+    low, high = np.asarray(low, float), np.asarray(high, float)
+    finite = np.isfinite(low) & np.isfinite(high)
+    centre = np.where(finite, 0.5 * (low + high), np.clip(0.0, low, high))
+    values = [centre]
+    for k in np.flatnonzero(finite):
+        for bound in (low[k], high[k]):
+            c = centre.copy()
+            c[k] = bound
+            values.append(c)
+    m = len(low)
+    K = np.zeros((len(values), horizon, m, n_state))
+    b = np.stack([np.broadcast_to(c, (horizon, m)) for c in values])
+    return K, b, [{"constant": c.tolist(), "source": -1} for c in values]
+
+
 def blend(theta_ls: np.ndarray, anchors: np.ndarray, ws: Sequence[float]) -> tuple[np.ndarray, list[tuple]]:
     """theta_w = (1 - w) theta_LS + w theta_a for every anchor a and w in ``ws``; theta_LS itself first, once.
 
@@ -163,6 +184,8 @@ def anchor_label(info: dict) -> str:
     """A short, comma-free description of an anchor (for ``start`` and epochs.csv)."""
     if "earlier" in info:
         return f"earlier controller of epoch {info['earlier']}"
+    if "constant" in info:
+        return "constant action [" + " ".join(f"{x:.3g}" for x in info["constant"]) + "]"
     point = " ".join(f"{x:.3g}" for x in info["point"])
     return f"LQR r={info['r']:g} rho={info['rho']:g} toward [{point}]"
 

@@ -33,7 +33,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from velm.control.anchors import anchor_label, blend, box_proxy, lqr_anchors, switch_times, time_switched
+from velm.control.anchors import (anchor_label, blend, box_proxy, constant_anchors, lqr_anchors, switch_times,
+                                  time_switched)
 from velm.control.coords import Coordinates, closed_loop_matrix, identity_coordinates, modal_coordinates
 from velm import configtree
 from velm.control.inductive import InductiveSets, box_losses, check_inductive, clip_excess, inductive_sweep
@@ -82,6 +83,9 @@ class DistillConfig:
     anchor_damping: tuple[float, ...] = (1.0, 10.0)   # Q weight of the actuated states (velocities)
     blend_ws: tuple[float, ...] = (0.25, 0.5, 0.75, 1.0)  # theta_w = (1 - w) theta_LS + w theta_anchor
     anchor_checks: int = 8                            # candidates checked on inductive boxes (early exit)
+    #: constant-action anchors: a = the centre of the action box, and each action at its low and its high bound
+    #: with the others at the centre (a strong first push is what lalo's escape from its initial box needs)
+    constant_anchors: bool = True
     # time-switched starts (velm addition, docs/shield.md): theta_LS for t < t_s, then an LQR anchor toward the
     # network's end state on the model; t_s from these fractions of the horizon and of theta_LS's safe prefix
     switch_fractions: tuple[float, ...] = (1.0, 0.75, 0.5, 0.25, 0.1)
@@ -564,6 +568,9 @@ class _Problem:
         if toward_network:
             points.append(self.pi_final)
         Ka, ba, infos = lqr_anchors(self.model, points, self.low, self.high, H, cfg.anchor_r, cfg.anchor_damping)
+        if cfg.constant_anchors:
+            Kc, bc, cinfos = constant_anchors(self.low, self.high, H, n)
+            Ka, ba, infos = np.concatenate([Ka, Kc]), np.concatenate([ba, bc]), infos + cinfos
         if self.priors:
             # controllers verified in earlier epochs and still valid for this model (the shield's tubes): their
             # blends with theta_LS follow the new network from a controller known to verify
@@ -598,16 +605,21 @@ class _Problem:
         A_ls = closed_loop_matrix(self.model, K[0], b[0], self.init_box.mean(axis=1), self.low, self.high)
         refs = (modal_coordinates(A_ls), *(p.coords for p in self.priors[:1] if not p.coords.identity))
         to_check = [i for i in order if not (i == 0 and stats["checked"])][:cfg.anchor_checks]
+        # the pure constant-action anchors come last, checked only while nothing else verified (a few cheap
+        # open-loop candidates that the two rankings may leave out of the budget)
+        last = [i for i, (a, w) in enumerate(labels) if w == 1.0 and a >= 0 and "constant" in infos[a]
+                and i not in to_check]
         # the sweeps in the original coordinates of all candidates to check: ONE batched sweep
         pre = self._sweep(K[to_check], b[to_check], ident, stop_at_violation=True) if to_check else None
         found: tuple | None = None     # (imitation loss, index, sets, coords) of the best verified candidate
-        for k, i in enumerate(to_check):
+        for k, i in enumerate(to_check + last):
             if clock.over():
                 break
-            if found is not None and LS[i] >= found[0]:
+            if found is not None and (LS[i] >= found[0] or k >= len(to_check)):
                 continue               # cannot beat the verified one already found
             # a blend in its own coordinates (car_racing's w = 0.25 blend verifies only there), then theta_LS's
-            sets, coords = self.sweep_own(K[i:i + 1], b[i:i + 1], refs, identity_sets=_take(pre, k))
+            sets, coords = self.sweep_own(K[i:i + 1], b[i:i + 1], refs,
+                                          identity_sets=_take(pre, k) if k < len(to_check) else None)
             stats["checked"] += 1
             loss = float(sets.loss[0])
             log.debug("anchor check %d: candidate %s, flowpipe loss %.3g, proxy %.3g, box loss %.3g, %.1f s",
