@@ -96,7 +96,7 @@ class DistillConfig:
     # from B_0 = X_0 widened by f times the spread of pi_NN's model rollouts, for f in these fractions (largest
     # first); the largest that verifies is kept, so that the shield's tube has room around the network's path
     # (a point X_0 otherwise gives a tube of width ~eps). () keeps B_0 = X_0.
-    widen: tuple[float, ...] = (0.2, 0.1, 0.05, 0.02, 0.01, 0.005, 0.002)
+    widen: tuple[float, ...] = (0.2, 0.1, 0.05, 0.02, 0.01, 0.005, 0.002, 1e-3, 5e-4, 2e-4, 1e-4)
 
     def __post_init__(self) -> None:
         if self.directions < 1 or not (1 <= self.top_b <= self.directions):
