@@ -1,6 +1,7 @@
 """Time-switched starts (theta_LS for t < t_s, then an LQR anchor) and load-independent distillation."""
 
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -11,6 +12,7 @@ import velm.control.inductive as inductive_mod
 from velm.control import approximate_card
 from velm.control.anchors import switch_times, time_switched
 from velm.control.distill import DistillConfig, SynthesisFailure, VerifiedController
+from velm.errors import ConfigError
 
 
 def drifting(S):
@@ -149,3 +151,44 @@ def test_bisection_moves_the_switch_later(pendulum, switched):
     t_grid = grid.start_stats["switch_time"]
     assert t_grid in switch_times(card.horizon, grid.start_stats["ls_safe_prefix"], DistillConfig().switch_fractions)
     assert switched.start_stats["switch_time"] >= t_grid
+
+
+def _linear(S):
+    """A stabilising linear policy of the pendulum that stays inside the action bounds on the tube."""
+    S = np.atleast_2d(S)
+    return np.clip(-0.6 * S[:, :1] - 0.5 * S[:, 1:2], -1.0, 1.0)
+
+
+def test_model_share_ranks_a_tube_by_how_much_of_the_network_it_accepts(pendulum):
+    """The (unsound, ranking-only) model share: 1 for a widened tube of the network's own linear fit, lower
+    for the same controller's tube from X_0 alone with a network that acts 0.05 away from it."""
+    card, model = pendulum
+    res = approximate_card(card, model, _linear, widen=(0.2,))
+    assert res.verified and res.start_stats["widened"] == 0.2
+    cfg = DistillConfig.for_benchmark("pendulum")
+    prob = distill_mod._Problem(model, _linear, card.spec_obj(), card.init_box, card.horizon, card.action_low,
+                                card.action_high, cfg, None)
+    prob.ls_init()
+    cand = distill_mod.Candidate(res.controller.K, res.controller.b, res.imitation_loss, res.boxes,
+                                 res.box_loss, res.coords, None, None)
+    assert prob.model_share(cand) == 1.0
+    thin = approximate_card(card, model, _linear, widen=())
+    shifted = distill_mod._Problem(model, lambda S: _linear(S) + 0.05, card.spec_obj(), card.init_box,
+                                   card.horizon, card.action_low, card.action_high, cfg, None)
+    thin_cand = replace(cand, boxes=thin.boxes, step_loss=thin.box_loss, coords=thin.coords)
+    assert 0.0 <= shifted.model_share(thin_cand) < 0.5
+
+
+def test_earlier_switches_are_kept_only_for_a_larger_model_share_and_stay_verified(pendulum, switched):
+    card, model = pendulum
+    res = switched
+    share = res.start_stats["model_share"]
+    assert 0.0 <= share <= 1.0
+    fixed = approximate_card(card, model, drifting, switch_widen_checks=0)
+    assert fixed.verified and share >= fixed.start_stats["model_share"]
+    with pytest.raises(ConfigError, match="switch_widen_checks"):
+        DistillConfig(switch_widen_checks=-1)
+    # whatever switch is kept, its boxes pass the independent inductive check
+    opts = DistillConfig.for_benchmark("pendulum").reach_kwargs(None)
+    ok, bad_steps = inductive_mod.check_inductive(model, res.controller_z, res.boxes, opts, res.coords)
+    assert ok and bad_steps.size == 0

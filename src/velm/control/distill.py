@@ -91,6 +91,8 @@ class DistillConfig:
     switch_fractions: tuple[float, ...] = (1.0, 0.75, 0.5, 0.25, 0.1)
     switch_checks: int = 6                            # switched candidates checked in other coordinates
     switch_refine: int = 3                            # bisection steps toward a later switch time
+    #: earlier switch times of a verified switched start widened and compared by the model share (0: none)
+    switch_widen_checks: int = 4
     refine_verified_ls: bool = False                  # run the search even when theta_LS itself verifies
     # widened initial boxes (velm addition, docs/shield.md): the verified controller's boxes are swept again
     # from B_0 = X_0 widened by f times the spread of pi_NN's model rollouts, for f in these fractions (largest
@@ -104,8 +106,10 @@ class DistillConfig:
         for name in ("alpha", "nu", "rollouts", "max_seconds"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"distillation {name} must be positive, got {getattr(self, name)}")
-        if self.switch_checks < 0 or self.switch_refine < 0 or any(not 0.0 < f <= 1.0 for f in self.switch_fractions):
-            raise ConfigError("switch_checks and switch_refine must be >= 0 and switch_fractions in (0, 1]")
+        if min(self.switch_checks, self.switch_refine, self.switch_widen_checks) < 0 \
+                or any(not 0.0 < f <= 1.0 for f in self.switch_fractions):
+            raise ConfigError("switch_checks, switch_refine and switch_widen_checks must be >= 0 and "
+                              "switch_fractions in (0, 1]")
         if any(not (0.0 < f and math.isfinite(f)) for f in self.widen):
             raise ConfigError(f"widen fractions must be positive and finite, got {list(self.widen)}")
         if self.anchor_checks < 0 or any(not 0.0 < w <= 1.0 for w in self.blend_ws) or \
@@ -507,6 +511,55 @@ class _Problem:
                 return replace(best, boxes=sets.boxes[0].copy(), step_loss=sets.step_loss[0].copy()), f
         return best, 0.0
 
+    def model_share(self, c: "Candidate") -> float:
+        """A cheap, NOT sound, estimate of the share of pi_NN's actions a shield on candidate ``c``'s tube
+        accepts: the imitation rollouts' initial states and noise, pi_NN's action taken where its next state
+        (a point) lies in a safe box B_i, i <= t + 1, of the tube, the candidate's action otherwise. It only
+        ranks tubes that are all verified (:meth:`widen_switched`)."""
+        S = self.S0.copy()
+        T = c.coords.T
+        lo, hi = c.boxes[..., 0], c.boxes[..., 1]
+        ok = c.step_loss == 0.0
+        accepted = 0
+        for t in range(self.H):
+            j = min(t + 1, self.H) + 1
+            S_nn = self.model.predict(S, self.pi_clipped(S))
+            Z = S_nn @ T.T
+            inside = np.any(np.all((Z[:, None] >= lo[None, :j]) & (Z[:, None] <= hi[None, :j]), axis=-1)
+                            & ok[None, :j], axis=1)
+            A_c = np.clip(S @ c.K[t].T + c.b[t], self.low, self.high)
+            S = np.where(inside[:, None], S_nn, self.model.predict(S, A_c))
+            if self.noise is not None:
+                S = S + self.noise[t]
+            if self.state_clip is not None:
+                S = np.clip(S, self.state_clip[0], self.state_clip[1])
+            S = np.clip(np.nan_to_num(S, nan=0.0, posinf=1e6, neginf=-1e6), -1e6, 1e6)
+            accepted += int(inside.sum())
+        return accepted / (self.H * len(S))
+
+    def widen_switched(self, best: "Candidate", widened: float, t_s: int) -> tuple["Candidate", float, int, float]:
+        """A verified time-switched start hands over to its anchor at t_s; an earlier switch can have a wider
+        tube (the fit's boxes grow fast from a point X_0, the anchor's do not). The same switch at up to
+        ``switch_widen_checks`` earlier times (the switch times below t_s, then t_s = 0: the anchor alone) is
+        widened like the start, and the tube with the largest :meth:`model_share` is kept (ties: the latest
+        switch). Returns (candidate, widening, t_s, share)."""
+        K_ls, b_ls, Ka, ba, _, times = self.switch_parts
+        best_share = self.model_share(best)
+        out = (best, widened, t_s, best_share)
+        earlier = [t for t in times if t < t_s][:max(self.cfg.switch_widen_checks - 1, 0)]
+        if self.cfg.switch_widen_checks > 0:
+            earlier.append(0)
+        for t in earlier:
+            Kt, bt, _ = time_switched(K_ls, b_ls, Ka[None], ba[None], [t])
+            cand, f = self.widen(replace(best, K=Kt[0], b=bt[0]))
+            if f == 0.0:
+                continue
+            share = self.model_share(cand)
+            log.debug("switch at t_s=%d widened by %g: model share %.3f", t, f, share)
+            if share > out[3]:
+                out = (replace(cand, imitation=float(self.imitation(Kt, bt)[0])), f, t, share)
+        return out
+
     def safe_prefix(self, sets: InductiveSets, coords: Coordinates) -> int:
         """How many boxes after B_0 of a (possibly stopped) single sweep are safe: boxes 1..v have loss 0."""
         boxes = sets.boxes[0]
@@ -720,6 +773,8 @@ class _Problem:
         Kf, bf, _ = time_switched(K_ls, b_ls, Ka[a:a + 1], ba[a:a + 1], [t_s])
         stats["switch_time"] = t_s
         stats["start"] = f"time-switched t_s={t_s} to {anchor_label(infos[a])}"
+        # what :meth:`widen_switched` needs to build the same switch at earlier times
+        self.switch_parts = (K_ls, b_ls, Ka[a], ba[a], anchor_label(infos[a]), times)
         self.coords = coords
         log.info("time-switched start: %s (imitation %.4g)", stats["start"], imitation)
         return _pack(Kf[0], bf[0]), Candidate.of(Kf, bf, 0, imitation, sets, coords, None, None), stats
@@ -918,6 +973,15 @@ def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any,
                                 prob.reach_calls, iterations, start_label, start_stats, clock.tripped)
 
     best, widened = prob.widen(best) if cfg.widen else (best, 0.0)
+    if cfg.widen and "switch_time" in start_stats and start_label.startswith("time-switched"):
+        best, widened, t_s, share = prob.widen_switched(best, widened, int(start_stats["switch_time"]))
+        if t_s != start_stats["switch_time"]:
+            log.info("time-switched start moved from t_s=%d to %d for a wider tube (model share %.3f)",
+                     start_stats["switch_time"], t_s, share)
+            start_stats["switch_time"] = t_s
+            start_label = start_stats["start"] = (f"time-switched t_s={t_s} to {prob.switch_parts[4]}" if t_s
+                                                  else f"anchor {prob.switch_parts[4]}")
+        start_stats["model_share"] = share
     start_stats["widened"] = widened
     if widened:
         log.info("B_0 widened by %g times the spread of the network's rollouts", widened)
