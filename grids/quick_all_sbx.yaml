@@ -1,6 +1,7 @@
 # grids/quick_all.yaml (all ten benchmarks x {velm, sac} x seeds 0, 1, 2, quick preset) with the cartpole
 # family's SAC in JAX (sbx-rl: pip install -e '.[jax]'): 16 model copies, 4 updates of 128 per step, learning
-# rate 3e-4, up to 80 000 model steps per epoch with early stopping. The quick preset's 20 000 SB3 steps leave
+# rate 3e-4, up to 80 000 model steps per epoch with early stopping after 4 evaluations (32 000 steps) without
+# improvement (their model returns are noisy early on). The quick preset's 20 000 SB3 steps leave
 # those networks unsafe on the model (docs/training.md, "Policy training speed"); the other seven benchmarks
 # keep the quick preset. The sac baseline of the three uses the same SAC. The grid behind docs/results.md.
 name: quick_all_sbx
@@ -12,6 +13,6 @@ backend: local
 retries: 1
 per_benchmark:
   cartpole: &sbx {sac.backend: sbx, sac.use_sde: false, sac.n_envs: 16, sac.gradient_steps: 4,
-                  sac.learning_rate: 3.0e-4, sac.steps_per_epoch: 80000, sac.eval_every: 8000}
+                  sac.learning_rate: 3.0e-4, sac.steps_per_epoch: 80000, sac.eval_every: 8000, sac.patience: 4}
   cartpole_move: *sbx
   cartpole_swing: *sbx
