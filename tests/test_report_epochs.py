@@ -12,6 +12,9 @@ def test_start_kinds():
     assert start_kind("anchor LQR r=10 rho=1 toward [0 0 0 0]") == "anchor"
     assert start_kind("search from least squares") == "search"
     assert start_kind("earlier tube") == "earlier tube"
+    assert start_kind("earlier controller of epoch 3") == "earlier controller"
+    assert start_kind("blend w=0.75 with earlier controller of epoch 1") == "blend"
+    assert start_kind("anchor constant action [10]") == "anchor"
     assert start_kind("") == "none" and start_kind("something new") == "other"
 
 
