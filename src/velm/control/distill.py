@@ -635,12 +635,23 @@ class _Problem:
             return theta_ls, None, stats
         if cfg.switch_fractions and prefix >= 1:
             targets = [a for a, info in enumerate(infos) if toward_network and info["source"] == 1] \
-                or list(range(len(infos)))
+                or [a for a, info in enumerate(infos) if "constant" not in info]
             found = self.switched_start(K[0], b[0], Ka[targets], ba[targets], [infos[a] for a in targets],
                                         prefix, stats, clock)
             if found is not None:
                 return found
-        cands, labels = blend(theta_ls, np.stack([_pack(k, bb) for k, bb in zip(Ka, ba)]), cfg.blend_ws)
+        thetas = np.stack([_pack(k, bb) for k, bb in zip(Ka, ba)])
+        closed = [a for a, info in enumerate(infos) if "constant" not in info]
+        cands, labels = blend(theta_ls, thetas[closed], cfg.blend_ws)
+        labels = [(closed[a] if a >= 0 else -1, w) for a, w in labels]
+        # the constant-action anchors are not blended and not ranked: only checked last, pure, while nothing
+        # else verified (their low imitation loss along their own rollouts, where pi_NN saturates, would
+        # otherwise pick open-loop tubes that follow the network less than the closed-loop anchors' do)
+        opened = [a for a in range(len(infos)) if a not in closed]
+        last = list(range(len(cands), len(cands) + len(opened)))
+        if opened:
+            cands = np.concatenate([cands, thetas[opened]])
+            labels += [(a, 1.0) for a in opened]
         stats["candidates"] = len(cands)
         K, b = _unpack(cands, H, m, n)
         LS, centres = self.imitation(K, b, centres=True)
@@ -652,16 +663,12 @@ class _Problem:
         # and all of them by the linear box-sweep score (which predicts the inductive check: a tightly
         # converging flowpipe can still have boxes that wrap, and the flowpipe loss of noisy models is
         # dominated by the wrapping of the accumulated eps and ranks badly)
-        order = _interleave(list(safe[np.argsort(LS[safe], kind="stable")]),
-                            list(np.lexsort((LS, FL, proxy))))
+        order = [i for i in _interleave(list(safe[np.argsort(LS[safe], kind="stable")]),
+                                        list(np.lexsort((LS, FL, proxy)))) if i not in last]
         best_loss, best_i = np.inf, int(order[0])
         A_ls = closed_loop_matrix(self.model, K[0], b[0], self.init_box.mean(axis=1), self.low, self.high)
         refs = (modal_coordinates(A_ls), *(p.coords for p in self.priors[:1] if not p.coords.identity))
         to_check = [i for i in order if not (i == 0 and stats["checked"])][:cfg.anchor_checks]
-        # the pure constant-action anchors come last, checked only while nothing else verified (a few cheap
-        # open-loop candidates that the two rankings may leave out of the budget)
-        last = [i for i, (a, w) in enumerate(labels) if w == 1.0 and a >= 0 and "constant" in infos[a]
-                and i not in to_check]
         # the sweeps in the original coordinates of all candidates to check: ONE batched sweep
         pre = self._sweep(K[to_check], b[to_check], ident, stop_at_violation=True) if to_check else None
         found: tuple | None = None     # (imitation loss, index, sets, coords) of the best verified candidate
