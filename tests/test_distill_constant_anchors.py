@@ -50,3 +50,18 @@ def test_lalo_with_a_network_that_pushes_the_wrong_way_verifies_a_constant_push(
         box = res.boxes[t + 1]
         assert np.all((Z >= box[:, 0]) & (Z <= box[:, 1]))
         assert np.all(card.spec_obj().holds(S))
+
+
+def test_constant_anchors_are_only_a_last_resort():
+    """Where a closed-loop anchor verifies, no constant action is chosen, even one that imitates a saturating
+    network as well (pendulum: u = 0 keeps |theta| <= 0.4 over the horizon from its small initial box)."""
+    card = vb.card("pendulum")
+    model = card.true_model(eps=1e-6)
+
+    def push(S):
+        return np.full((len(S), 1), 1.0)
+
+    res = approximate_card(card, model, push, max_iters=1)
+    assert res.verified and "constant" not in res.start, res.start
+    only = approximate_card(card, model, push, anchor_r=(), switch_fractions=(), max_iters=1)
+    assert only.verified and "constant action [0]" in only.start
