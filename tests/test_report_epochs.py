@@ -47,6 +47,10 @@ def test_goal_lines_count_benchmarks_against_the_paper():
     summaries = {"pendulum": [{"intervention_rate": 0.05, "final_return": -2.0},
                               {"intervention_rate": 0.07, "final_return": -3.0}],     # rate 0.06 <= 0.07
                  "acc": [{"intervention_rate": 0.3, "final_return": 600.0}]}       # return 600 >= 530
-    [line] = goal_lines(summaries, {"pendulum": (0.07, 0.0), "acc": (0.23, 0.78)},
-                        {"pendulum": -2.36, "acc": 530})
+    line, runs = goal_lines(summaries, {"pendulum": (0.07, 0.0), "acc": (0.23, 0.78)},
+                            {"pendulum": -2.36, "acc": 530})
     assert "on 1 of 2 benchmarks (pendulum)" in line and "artifact's on 1 of 2 (acc)" in line
+    assert "0 epochs verified and 0 failed; 0 unsafe steps" in runs
+    summaries["acc"][0].update(seed=2, verified_epochs=1, failed_epochs=2, unsafe_after_random=0, model_outside=3)
+    runs = goal_lines(summaries, {}, {})[1]
+    assert "1 epochs verified and 2 failed (acc seed 2)" in runs and "3 real transitions outside" in runs

@@ -98,7 +98,18 @@ def goal_lines(summaries_by_benchmark: dict[str, list[dict]], paper_rates: dict[
             returned.append(b)
             if float(np.mean(rets)) >= artifact_returns[b]:
                 ret_ok.append(b)
-    return [f"- **velm against the paper**: intervention rate at or below the paper's VELM rate on "
-            f"{len(rate_ok)} of {len(rated)} benchmarks ({', '.join(rate_ok) or 'none'}); final return at or "
-            f"above the artifact's on {len(ret_ok)} of {len(returned)} ({', '.join(ret_ok) or 'none'}); means over "
-            "seeds."]
+    lines = [f"- **velm against the paper**: intervention rate at or below the paper's VELM rate on "
+             f"{len(rate_ok)} of {len(rated)} benchmarks ({', '.join(rate_ok) or 'none'}); final return at or "
+             f"above the artifact's on {len(ret_ok)} of {len(returned)} ({', '.join(ret_ok) or 'none'}); means "
+             "over seeds."]
+    runs = [(b, s) for b, ss in summaries_by_benchmark.items() for s in ss]
+    if runs:
+        def total(key: str) -> int:
+            return int(sum(float(s.get(key) or 0) for _, s in runs))
+
+        failed = sorted({f"{b} seed {s.get('seed', '?')}" for b, s in runs if float(s.get("failed_epochs") or 0)})
+        lines.append(f"- **velm, every run**: {total('verified_epochs')} epochs verified and "
+                     f"{total('failed_epochs')} failed" + (f" ({', '.join(failed)})" if failed else "")
+                     + f"; {total('unsafe_after_random')} unsafe steps after epoch 0; "
+                     f"{total('model_outside')} real transitions outside the model's F.")
+    return lines
