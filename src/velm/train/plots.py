@@ -211,14 +211,14 @@ def plot_boxes(card, boxes: np.ndarray, trajectories: list[np.ndarray], interven
     n_steps = int(sum(len(np.asarray(iv)) for iv in interventions))
     sets_label = "verified sets (inductive)" if n_tubes == 1 else f"verified sets: union of {n_tubes} tubes"
     handles = [Patch(fc="#9ee09e", alpha=0.6, label=sets_label),
-               Patch(fc="none", ec="#2e7d32", label="initial set"),
+               Patch(fc="none", ec="#2e7d32", label="B_0 of the first tube (holds the initial states)"),
                Line2D([], [], color="#1f77b4", lw=0.9, label="shielded real episodes (network's actions)")]
     if any_iv:
         handles.append(Line2D([], [], ls="none", marker="o", ms=4, color="#ffb000", mec="#8a6100",
                               label=f"shield interventions ({n_iv} of {n_steps} steps)"))
     else:
         handles.append(Line2D([], [], ls="none", label=f"no shield intervention ({n_steps} steps)"))
-    unsafe_label = "unsafe" + (" (slice: other states at the initial set's centre)" if sliced else "")
+    unsafe_label = "unsafe" + (" (slice: other states at B_0's centre)" if sliced else "")
     handles += [Patch(fc="#e57373", alpha=0.5, label=unsafe_label),
                 Line2D([], [], color="#b71c1c", lw=1.2, label="boundary of the safe set")]
     if closest is not None:
