@@ -54,6 +54,20 @@ def test_micro_grid_local_backend_and_report(tmp_path):
     # running it again is a resume with nothing left to do
     again = run(MICRO, tmp_path, backend="local", workers=2)
     assert all(o.status.startswith("skipped") for o in again.outcomes)
+    # the same directory with other settings for acc: its finished cells are kept as they are, not re-run,
+    # and reported (the CLI lists them with the failures)
+    acc = root / "cells" / "acc-velm-s0" / "metrics.csv"
+    before = acc.read_bytes(), acc.stat().st_mtime_ns
+    changed = run({**MICRO, "per_benchmark": {"acc": {"distill.rollouts": 12}}}, tmp_path, backend="local",
+                  workers=2)
+    status = {o.id: o.status for o in changed.outcomes}
+    assert all(status[c].startswith("skipped") for c in status if c.startswith("pendulum"))
+    stale = [o for o in changed.failed]
+    assert sorted(o.id for o in stale) == ["acc-sac-s0", "acc-sac-s1", "acc-velm-s0", "acc-velm-s1"]
+    assert all("overrides.distill.rollouts differ" in o.error and "move" in o.error for o in stale)
+    assert (acc.read_bytes(), acc.stat().st_mtime_ns) == before
+    record = json.loads((root / "status.json").read_text())["acc-velm-s0"]
+    assert record["status"] == "finished" and "distill.rollouts" in record["stale"]
 
 
 def test_killed_grid_resumes_without_rerunning_finished_cells(tmp_path):

@@ -32,7 +32,7 @@ from velm.experiments.grid import Cell, Grid, check_workers, grid_from_dict, loa
 from velm.train.lock import DirectoryLock
 from velm.train.rundir import usable_root
 
-__all__ = ["run", "CellStatus", "CellOutcome", "ExperimentResult", "cell_finished"]
+__all__ = ["run", "CellStatus", "CellOutcome", "ExperimentResult", "cell_finished", "cell_spec", "SPEC_FILE"]
 
 log = logging.getLogger(__name__)
 
@@ -45,6 +45,8 @@ class CellStatus(str, enum.Enum):
     FINISHED = "finished"
     FAILED = "failed"
     SKIPPED = "skipped (already finished)"
+    #: finished earlier with other settings than the grid now gives the cell: kept as it is, not re-run
+    STALE = "kept: finished with other settings"
 
     def __str__(self) -> str:
         return self.value
@@ -68,7 +70,8 @@ class ExperimentResult:
 
     @property
     def failed(self) -> list[CellOutcome]:
-        return [o for o in self.outcomes if o.status is CellStatus.FAILED]
+        """The cells that failed, and the finished cells whose settings are no longer the grid's (stale)."""
+        return [o for o in self.outcomes if o.status in (CellStatus.FAILED, CellStatus.STALE)]
 
 
 def cell_finished(cell_dir: Path) -> bool:
@@ -78,6 +81,41 @@ def cell_finished(cell_dir: Path) -> bool:
     except (OSError, json.JSONDecodeError):
         return False
     return bool(state.get("finished")) and (cell_dir / "summary.json").is_file()
+
+
+#: what a finished cell was run with (benchmark, method, seed, preset, overrides), written by the driver
+SPEC_FILE = "grid_cell.json"
+
+
+def cell_spec(cell: Cell) -> dict:
+    """The settings of a cell as the grid gives them, in the JSON form ``SPEC_FILE`` holds."""
+    return json.loads(json.dumps({"benchmark": cell.benchmark, "method": cell.method, "seed": cell.seed,
+                                  "preset": cell.preset, "overrides": dict(cell.overrides)}, sort_keys=True))
+
+
+def _stale_reason(cell: Cell, d: Path) -> str:
+    """Why the finished cell ``d`` no longer has the grid's settings ("" when it has them, or when it predates
+    ``SPEC_FILE`` and cannot tell)."""
+    try:
+        saved = json.loads((d / SPEC_FILE).read_text())
+    except FileNotFoundError:
+        return ""
+    except (OSError, ValueError) as exc:
+        return f"its {SPEC_FILE} cannot be read ({exc})"
+    want = cell_spec(cell)
+    if saved == want:
+        return ""
+    keys = sorted(k for k in want if k != "overrides" and saved.get(k) != want[k])
+    old, new = saved.get("overrides") or {}, want["overrides"]
+    keys += sorted(f"overrides.{k}" for k in set(old) | set(new) if old.get(k) != new.get(k))
+    return (f"it finished with other settings than the grid now gives it ({', '.join(keys) or 'unreadable'} "
+            f"differ); it is kept as it is: move {d} away to run it with the new settings")
+
+
+def _write_spec(cell: Cell, d: Path) -> None:
+    tmp = d / f".{SPEC_FILE}.tmp"
+    tmp.write_text(json.dumps(cell_spec(cell), indent=1, sort_keys=True))
+    os.replace(tmp, d / SPEC_FILE)
 
 
 #: seconds between two checks of a worker that its driver is still alive
@@ -156,8 +194,11 @@ def _write_status(path: Path, outcomes: dict[str, CellOutcome], earlier: dict[st
     records = {}
     for k, v in outcomes.items():
         old = earlier.get(k)
-        keep = v.status is CellStatus.SKIPPED and old and old.get("status") == CellStatus.FINISHED.value
+        keep = v.status in (CellStatus.SKIPPED, CellStatus.STALE) and old \
+            and old.get("status") == CellStatus.FINISHED.value
         records[k] = old if keep else {**asdict(v), "status": v.status.value}
+        if v.status is CellStatus.STALE:     # the finished run's record stays; why it is not the grid's is added
+            records[k] = {**records[k], "stale": v.error}
     tmp = path / ".status.json.tmp"
     tmp.write_text(json.dumps(records, indent=2))
     os.replace(tmp, path / "status.json")
@@ -264,7 +305,12 @@ def _run_grid(grid: Grid, root: Path, backend: str, workers: int, progress: Prog
     for cell in grid.cells():
         d = root / "cells" / cell.id
         if cell_finished(d):
-            outcomes[cell.id] = CellOutcome(cell.id, CellStatus.SKIPPED, 0, 0.0)
+            stale = _stale_reason(cell, d)
+            if stale:
+                log.warning("cell %s: %s", cell.id, stale)
+                outcomes[cell.id] = CellOutcome(cell.id, CellStatus.STALE, 0, 0.0, stale)
+            else:
+                outcomes[cell.id] = CellOutcome(cell.id, CellStatus.SKIPPED, 0, 0.0)
         else:
             jobs.append((cell, d))
     total = len(grid.cells())
@@ -281,6 +327,7 @@ def _run_grid(grid: Grid, root: Path, backend: str, workers: int, progress: Prog
         counts["running"] -= 1
         assert out is not None
         if out["ok"]:
+            _write_spec(cell, root / "cells" / cell.id)
             counts["done"] += 1
             cell_seconds.append(out["seconds"])
             outcomes[cell.id] = CellOutcome(cell.id, CellStatus.FINISHED, attempts[cell.id], out["seconds"])
