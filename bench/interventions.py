@@ -40,18 +40,14 @@ def classify(run_dir: str) -> dict:
             out["interventions"] += 1
             s = states[t]
             a = np.clip(policy.propose(s), shield.low, shield.high)
-            lo, hi = shield.enclosure.bounds(s, a)
-            first = None
-            for k, tube in enumerate(shield._tubes):
-                zlo, zhi = tube.z_point(lo, hi)
-                hits = [i for i in range(shield.H + 1) if shield.target_ok[k, i] and tube.in_box(i, zlo, zhi)]
-                if hits:
-                    first = hits[0] if first is None else min(first, hits[0])
-            if first is None:
+            lo, hi = shield.enclosure.batch(s[None], a[None])
+            # the shield's own containment test, over every index of every tube: (tubes, H + 1)
+            fits = shield._fits_batch(lo, hi, np.array([shield.H]), shield.H + 1, True)[0].any(axis=0)
+            if not fits.any():
                 out["outside"] += 1
             else:
                 out["later index"] += 1
-                ahead.append(first - (int(t) + 1))
+                ahead.append(int(np.argmax(fits)) - (int(t) + 1))
     out["ahead by (median)"] = float(np.median(ahead)) if ahead else None
     return out
 

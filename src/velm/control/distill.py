@@ -779,12 +779,17 @@ class _Problem:
         t_s = lo
         Kf, bf, _ = time_switched(K_ls, b_ls, Ka[a:a + 1], ba[a:a + 1], [t_s])
         stats["switch_time"] = t_s
-        stats["start"] = f"time-switched t_s={t_s} to {anchor_label(infos[a])}"
+        stats["start"] = _switch_label(t_s, anchor_label(infos[a]))
         # what :meth:`widen_switched` needs to build the same switch at earlier times
         self.switch_parts = (K_ls, b_ls, Ka[a], ba[a], anchor_label(infos[a]), times)
         self.coords = coords
         log.info("time-switched start: %s (imitation %.4g)", stats["start"], imitation)
         return _pack(Kf[0], bf[0]), Candidate.of(Kf, bf, 0, imitation, sets, coords, None, None), stats
+
+
+def _switch_label(t_s: int, anchor: str) -> str:
+    """The ``start`` of the fit switched to ``anchor`` at t_s (t_s = 0: the anchor alone)."""
+    return f"time-switched t_s={t_s} to {anchor}" if t_s else f"anchor {anchor}"
 
 
 def _blend_label(label: tuple[int, float], infos: list[dict]) -> str:
@@ -986,8 +991,7 @@ def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any,
             log.info("time-switched start moved from t_s=%d to %d for a wider tube (model share %.3f)",
                      start_stats["switch_time"], t_s, share)
             start_stats["switch_time"] = t_s
-            start_label = start_stats["start"] = (f"time-switched t_s={t_s} to {prob.switch_parts[4]}" if t_s
-                                                  else f"anchor {prob.switch_parts[4]}")
+            start_label = start_stats["start"] = _switch_label(t_s, prob.switch_parts[4])
         start_stats["model_share"] = share
     start_stats["widened"] = widened
     if widened:
