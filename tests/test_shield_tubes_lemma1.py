@@ -1,8 +1,9 @@
 """Lemma 1 with several tubes, on models learned by velm.model: two controllers verified on the same learned
 model (different distilled policies, one in modal and one in the state's own coordinates) shield 1000 rollouts
 in the model with noise inside +-eps and an adversarial proposal policy; no state is unsafe and every state s_t
-lies in some box B^k_i, i <= t, of some tube k. A second pass runs single steps (the path that remembers the
-tube the state is in) and checks that the tubes are actually switched between."""
+lies in some box B^k_i, i <= t, of some tube k, or in any box of a looped tube (one whose last gain maps B_H
+back into the tube). A second pass runs single steps (the path that remembers the tube the state is in) and
+checks that the tubes are actually switched between."""
 
 import numpy as np
 import pytest
@@ -45,12 +46,13 @@ def tubes_problem(request):
 
 
 def in_some_tube(tubes, S, upto):
-    """Per state: is T_k s inside some B^k_i, i <= upto, of some tube (a relative tolerance of 1e-12 absorbs the
-    rounding of T s)."""
+    """Per state: is T_k s inside some B^k_i, i <= upto (any i in a looped tube), of some tube (a relative
+    tolerance of 1e-12 absorbs the rounding of T s)."""
     hit = np.zeros(len(S), dtype=bool)
     for v in tubes:
         Z = v.coords.z_of(S)
-        lo, hi = v.boxes[: upto + 1, :, 0], v.boxes[: upto + 1, :, 1]
+        top = len(v.boxes) - 1 if v.wrap is not None else upto
+        lo, hi = v.boxes[: top + 1, :, 0], v.boxes[: top + 1, :, 1]
         tol = 1e-12 * (1 + np.abs(lo) + np.abs(hi))
         hit |= np.any(np.all((Z[:, None] >= lo[None] - tol) & (Z[:, None] <= hi[None] + tol), axis=-1), axis=1)
     return hit
@@ -98,5 +100,5 @@ def test_single_steps_track_the_tube_and_keep_lemma1(tubes_problem):
             assert spec.holds(s[None]).all() and in_some_tube(tubes, s[None], t + 1).all()
             assert landing is not None, "a played action was not proven to land in a tube"
             k, i = landing
-            assert i <= t + 1 and in_some_tube([tubes[k]], s[None], i).all()
+            assert (i <= t + 1 or tubes[k].wrap is not None) and in_some_tube([tubes[k]], s[None], i).all()
     assert shield.stats.model_outside == 0 and shield.stats.unproven_fallbacks == 0

@@ -37,7 +37,8 @@ from velm.control.anchors import (anchor_label, blend, box_proxy, constant_ancho
                                   time_switched)
 from velm.control.coords import Coordinates, closed_loop_matrix, identity_coordinates, modal_coordinates
 from velm import configtree
-from velm.control.inductive import InductiveSets, box_losses, check_inductive, clip_excess, inductive_sweep
+from velm.control.inductive import (InductiveSets, box_losses, check_inductive, clip_excess, inductive_sweep,
+                                   close_tube, terminal_wrap)
 from velm.control.linear import TimeVaryingLinear
 from velm.control.policy import as_batch_policy, rollout
 from velm.errors import ConfigError, VerificationFailed
@@ -99,6 +100,10 @@ class DistillConfig:
     # first); the largest that verifies is kept, so that the shield's tube has room around the network's path
     # (a point X_0 otherwise gives a tube of width ~eps). () keeps B_0 = X_0.
     widen: tuple[float, ...] = (0.2, 0.1, 0.05, 0.02, 0.01, 0.005, 0.002, 1e-3, 5e-4, 2e-4, 1e-4)
+    # looped tubes (velm addition, docs/shield.md): when the last gain does not map B_H back into the tube, B_H
+    # is grown about its centre by these factors (smallest first) and the first grown box that is safe and
+    # maps into the tube replaces it; () only tests the box as swept
+    loop_growth: tuple[float, ...] = (1.5, 2.0, 3.0, 5.0, 8.0)
 
     def __post_init__(self) -> None:
         if self.directions < 1 or not (1 <= self.top_b <= self.directions):
@@ -112,6 +117,8 @@ class DistillConfig:
                               "switch_fractions in (0, 1]")
         if any(not (0.0 < f and math.isfinite(f)) for f in self.widen):
             raise ConfigError(f"widen fractions must be positive and finite, got {list(self.widen)}")
+        if any(not (1.0 < f and math.isfinite(f)) for f in self.loop_growth):
+            raise ConfigError(f"loop_growth factors must be finite and above 1, got {list(self.loop_growth)}")
         if self.anchor_checks < 0 or any(not 0.0 < w <= 1.0 for w in self.blend_ws) or \
                 any(not r > 0 for r in self.anchor_r) or any(not q > 0 for q in self.anchor_damping):
             raise ConfigError("anchor_checks must be >= 0, blend_ws in (0, 1], anchor_r and anchor_damping positive")
@@ -168,6 +175,9 @@ class VerifiedController:
     checked: bool = True
     start_stats: dict = field(default_factory=dict)   # candidates built and checked by the start
     time_capped: bool = False     # the wall-clock safety net (max_seconds) cut the search short
+    #: w in 1..H with F(B_H, pi(., H-1)) inside the safe box B_w (a looped tube, ``terminal_wrap``), or None;
+    #: found by the same checks as the boxes, and found again by :meth:`recheck`
+    wrap: int | None = None
 
     verified = True
 
@@ -194,7 +204,8 @@ class VerifiedController:
                 "boxes": self.boxes.tolist(), "box_loss": self.box_loss.tolist(),
                 "imitation_loss": self.imitation_loss, "history": self.history, "seconds": self.seconds,
                 "reach_calls": self.reach_calls, "iterations": self.iterations, "start": self.start,
-                "start_stats": self.start_stats, "time_capped": self.time_capped, "reach": asdict(self.reach)}
+                "start_stats": self.start_stats, "time_capped": self.time_capped, "reach": asdict(self.reach),
+                "wrap": self.wrap}
 
     def recheck(self, model, spec, *, state_clip: tuple[np.ndarray, np.ndarray] | None = None
                 ) -> "VerifiedController":
@@ -219,7 +230,8 @@ class VerifiedController:
         if np.any(loss[1:] > 0):
             unsafe = (np.flatnonzero(loss[1:] > 0) + 1).tolist()
             raise VerificationFailed(f"boxes {unsafe[:10]} are not inside the safe set of this formula")
-        return replace(self, box_loss=loss, checked=True)
+        wrap = terminal_wrap(model, cz, self.boxes, loss, options, self.coords)
+        return replace(self, box_loss=loss, checked=True, wrap=wrap)
 
     def save(self, path: str | Path) -> None:
         """Write controller, boxes and statistics as one JSON file (round-trip precision)."""
@@ -253,7 +265,8 @@ class VerifiedController:
                        float(d["seconds"]), int(d["reach_calls"]), int(d["iterations"]), None,
                        Coordinates.from_dict(d["coordinates"]), TimeVaryingLinear.from_dict(d["controller_z"]),
                        str(start), configtree.build(ReachOptions, d.get("reach", {}), "reach"),
-                       checked=False, start_stats=stats, time_capped=bool(d.get("time_capped", False)))
+                       checked=False, start_stats=stats, time_capped=bool(d.get("time_capped", False)),
+                       wrap=None if d.get("wrap") is None else int(d["wrap"]))
         except (KeyError, TypeError, ValueError) as exc:
             raise ConfigError(f"a verified-controller file with a missing or malformed field: {exc!r}") from exc
 
@@ -1009,11 +1022,22 @@ def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any,
                   f"max box loss {float(np.max(bl[1:])):.3g}); this indicates an inconsistent reachability result")
         return SynthesisFailure(reason, ctrl, float(np.max(bl[1:])), history, seconds, prob.reach_calls, iterations,
                                 start_label, start_stats, clock.tripped)
-    log.info("verified after %d iteration(s), %.2f s, %d reach calls, L_S=%.4g", iterations, seconds,
-             prob.reach_calls, best.imitation)
+    closed, closed_loss, wrap, calls = close_tube(model, ctrl_z, boxes, bl, spec, prob.reach_kw, coords,
+                                                  cfg.loop_growth)
+    prob.reach_calls += calls
+    if closed is not boxes:   # B_H was grown: the whole family is checked again before it is kept
+        ok, _ = check_inductive(model, ctrl_z, closed, prob.reach_kw, coords)
+        prob.reach_calls += 1
+        if ok and not np.any(box_losses(spec, coords.to_s(closed))[1:] > 0):
+            boxes, bl = closed, closed_loss
+        else:
+            wrap = None
+    seconds = clock.elapsed()
+    log.info("verified after %d iteration(s), %.2f s, %d reach calls, L_S=%.4g%s", iterations, seconds,
+             prob.reach_calls, best.imitation, "" if wrap is None else f", looped (B_H maps into B_{wrap})")
     return VerifiedController(ctrl, boxes, bl, best.imitation, history, seconds, prob.reach_calls, iterations,
                               best.flow, coords, ctrl_z, start_label, cfg.reach, start_stats=start_stats,
-                              time_capped=clock.tripped)
+                              time_capped=clock.tripped, wrap=wrap)
 
 
 def approximate_card(card, model, policy: Any, *, config: DistillConfig | None = None,

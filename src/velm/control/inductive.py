@@ -10,7 +10,8 @@ them is one ``reach_batch`` call.
 
 :func:`check_inductive` re-checks a finished family of boxes independently with ONE batched call (element i
 starts from B_i with its own gain K[i]), and :func:`box_losses` bounds the formula's loss on every box soundly
-(``Spec.box_loss``).
+(``Spec.box_loss``). :func:`terminal_wrap` asks whether the last gain maps the last box back into a safe box of
+the tube (a looped tube, usable past its horizon).
 """
 
 from __future__ import annotations
@@ -26,7 +27,8 @@ from velm.control.coords import Coordinates
 from velm.errors import ReachError
 from velm.reach.options import ReachOptions, Status
 
-__all__ = ["InductiveSets", "inductive_sweep", "check_inductive", "box_losses", "clip_excess", "reach_options"]
+__all__ = ["InductiveSets", "inductive_sweep", "check_inductive", "terminal_wrap", "box_losses", "clip_excess",
+           "reach_options"]
 
 log = logging.getLogger(__name__)
 
@@ -196,3 +198,88 @@ def check_inductive(model, controller, boxes: np.ndarray, options: dict | None =
     if clip is not None:   # the unclipped z-model stands for the clipped one only inside the clip box
         good &= clip_excess(coords.to_s(boxes[1:]), clip) == 0.0
     return bool(np.all(good)), np.flatnonzero(~good)
+
+
+def _loop_targets(model, controller, boxes: np.ndarray, box_loss: np.ndarray, lasts: np.ndarray,
+                  last_loss: np.ndarray, options: dict | None, coords: Coordinates | None) -> list[int | None]:
+    """For each candidate last box L (F, n, 2) of the tube B_0..B_{H-1}, L: the largest w in 1..H with
+    F(L, pi_theta(., H-1)) inside B_w (B_H = L) and B_w safe, or None. One batched reachability call."""
+    options = dict(options or {})
+    clip = None
+    if coords is not None and not coords.identity:
+        clip = options.pop("state_clip", None)
+        zmodel = coords.model(model)
+        options["jacobian"] = coords.jacobian(zmodel)
+        model = zmodel
+    H = controller.horizon
+    F = len(lasts)
+    res = _reach_batch()(model, np.repeat(controller.K[H - 1:H, None], F, axis=0),
+                         np.repeat(controller.b[H - 1:H, None], F, axis=0), controller.low, controller.high,
+                         lasts, 1, **options)
+    imgs = np.asarray(res.boxes, dtype=float)[:, 1]                               # (F, n, 2)
+    safe = np.asarray(box_loss, dtype=float)[:H] == 0.0
+    safe[0] = False                                       # B_0 need not be safe and is never a target
+    if clip is not None:   # the unclipped z-model stands for the clipped one only inside the clip box
+        safe &= clip_excess(coords.to_s(boxes[:H]), clip) == 0.0
+        last_ok = (np.asarray(last_loss) == 0.0) & (clip_excess(coords.to_s(lasts), clip) == 0.0)
+    else:
+        last_ok = np.asarray(last_loss) == 0.0
+    out: list[int | None] = []
+    for f in range(F):
+        if res.status[f] != Status.OK or not np.all(np.isfinite(imgs[f])):
+            out.append(None)
+            continue
+        targets = np.concatenate([boxes[:H], lasts[f:f + 1]])
+        inside = np.all((imgs[f][None, :, 0] >= targets[:, :, 0]) & (imgs[f][None, :, 1] <= targets[:, :, 1]),
+                        axis=-1) & np.append(safe, last_ok[f])
+        hits = np.flatnonzero(inside)
+        out.append(int(hits[-1]) if hits.size else None)
+    return out
+
+
+def terminal_wrap(model, controller, boxes: np.ndarray, box_loss: np.ndarray, options: dict | None = None,
+                  coords: Coordinates | None = None) -> int | None:
+    """The largest w in 1..H with F(B_H, pi_theta(., H-1)) inside B_w and B_w safe (box loss 0), or None.
+
+    One sound reachability step from the last box with the last gain (the same call as one element of
+    :func:`check_inductive`; ``controller`` acts on the coordinates of the boxes). Such a w closes the tube into a
+    loop: from B_H the controller's last gain leads back into B_w, so the fallback never runs out of boxes and a
+    state in any box of the tube can be kept in the tube's safe boxes for ever (docs/shield.md, "Looped tubes")."""
+    boxes = np.asarray(boxes, dtype=float)
+    H = controller.horizon
+    if boxes.shape[0] != H + 1:
+        raise ReachError(f"need H+1 = {H + 1} boxes for a controller of horizon {H}, got {boxes.shape[0]}")
+    if not np.all(np.isfinite(boxes)):
+        return None
+    loss = np.asarray(box_loss, dtype=float)
+    return _loop_targets(model, controller, boxes, loss, boxes[H:], loss[H:], options, coords)[0]
+
+
+def close_tube(model, controller, boxes: np.ndarray, box_loss: np.ndarray, spec, options: dict | None = None,
+               coords: Coordinates | None = None, growth: tuple[float, ...] = ()
+               ) -> tuple[np.ndarray, np.ndarray, int | None, int]:
+    """(boxes, box_loss, wrap, reach calls): the tube as it is when :func:`terminal_wrap` finds a loop, else with
+    B_H grown about its centre by the first factor of ``growth`` whose grown box is safe and loops.
+
+    A grown B_H contains the old one, so F(B_{H-1}, pi_theta(., H-1)) inside B_H still holds and the family stays
+    inductive; the caller re-checks it all the same. Returns the boxes unchanged (wrap None) when nothing loops."""
+    boxes = np.asarray(boxes, dtype=float)
+    wrap = terminal_wrap(model, controller, boxes, box_loss, options, coords)
+    if wrap is not None or not growth or not np.all(np.isfinite(boxes)):
+        return boxes, box_loss, wrap, 1
+    last = boxes[-1]
+    c, r = (last[:, 0] + last[:, 1]) / 2, (last[:, 1] - last[:, 0]) / 2
+    g = np.asarray(sorted(growth), dtype=float)[:, None]
+    lasts = np.stack([np.minimum(last[None, :, 0], c - g * r), np.maximum(last[None, :, 1], c + g * r)], axis=-1)
+    s_lasts = lasts if coords is None else coords.to_s(lasts)
+    last_loss = box_losses(spec, s_lasts)
+    found = _loop_targets(model, controller, boxes, np.asarray(box_loss, dtype=float), lasts, last_loss, options,
+                          coords)
+    for f, w in enumerate(found):
+        if w is not None:
+            grown = boxes.copy()
+            grown[-1] = lasts[f]
+            loss = np.asarray(box_loss, dtype=float).copy()
+            loss[-1] = last_loss[f]
+            return grown, loss, w, 2
+    return boxes, box_loss, None, 2

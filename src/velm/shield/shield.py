@@ -5,22 +5,28 @@ A *tube* is one verified controller pi_k with its inductive boxes B^k_0..B^k_H i
 T_k s lies in B^k_i). Every tube the shield holds is verified (or re-checked) for the same model with its eps,
 F(s, a) = f(s, a) + [-eps, eps], and all share one horizon H.
 
-Accept rule. At state s and time t the shield lets the neural action a_NN through iff the sound enclosure of
-T_k F(s, a_NN) lies inside some box B^k_j of some tube k with j <= min(t+1, H) (boxes whose formula loss is not
-0, such as an initial box inside the unsafe set, are never targets).
+Looped tubes. A tube whose last gain maps its last box back into one of its safe boxes, F(B^k_H, pi_k(., H-1))
+inside B^k_w with 1 <= w <= H (``VerifiedController.wrap``, proved like the boxes), never runs out of boxes: from
+B^k_H the fallback plays pi_k(., H-1) and lands in B^k_w. Its boxes are admissible at every time.
 
-Fallback rule. Otherwise it plays pi_k(s, i) for a tube k and the largest i <= min(t, H-1) with s in B^k_i. The
-tube is the one the state was last proven to enter (``landing``), if s is in one of its admissible boxes, else
-the first tube of the list that has one. Each tube's boxes are inductive, F(B^k_i, pi_k(., i)) inside
-B^k_{i+1}, so the fallback keeps the state inside the tube it uses.
+Accept rule. At state s and time t the shield lets the neural action a_NN through iff the sound enclosure of
+T_k F(s, a_NN) lies inside some box B^k_j of some tube k with j <= min(t+1, H), or with any j when tube k is
+looped (boxes whose formula loss is not 0, such as an initial box inside the unsafe set, are never targets).
+
+Fallback rule. Otherwise it plays pi_k(s, i) for a tube k and the largest admissible i with s in B^k_i
+(i <= min(t, H-1); i <= H in a looped tube, where i = H plays the gain of step H-1). The tube is the one the
+state was last proven to enter (``landing``), if s is in one of its admissible boxes, else the first tube of
+the list that has one. Each tube's boxes are inductive, F(B^k_i, pi_k(., i)) inside B^k_{i+1} (and
+F(B^k_H, pi_k(., H-1)) inside B^k_w for a looped one), so the fallback keeps the state inside the tube it uses.
 
 Lemma 1 with several tubes (docs/shield.md states it in full): the invariant is "s_t lies in some box B^k_i with
-i <= t of some tube k". It holds at t = 0 (B^k_0 is the initial box); an accepted a_NN keeps it by the accept
-rule (the next state lies in a B^k_j, j <= t+1); a fallback keeps it by inductiveness (the next state lies in
-B^k_{i+1}, i+1 <= t+1). Switching tubes is free because the invariant names no particular tube: any tube's box
-is as good as any other's, since all are inductive for their own controller under the same F. Every box with
-index >= 1 that is a target has formula loss 0, so every state after the first satisfies the formula as long
-as the real transitions stay inside F.
+i <= t of some tube k, or in any box of a looped tube". It holds at t = 0 (B^k_0 is the initial box); an
+accepted a_NN keeps it by the accept rule (the next state lies in a B^k_j, j <= t+1, or in a looped tube's
+box); a fallback keeps it by inductiveness (the next state lies in B^k_{i+1}, i+1 <= t+1, or in a box of the
+same looped tube). Switching tubes is free because the invariant names no particular tube: any tube's box is as
+good as any other's, since all are inductive for their own controller under the same F. Every box with index
+>= 1 that is a target has formula loss 0, so every state after the first satisfies the formula as long as the
+real transitions stay inside F.
 
 Recovery rule (s in no box B^k_i with i <= min(t, H-1) of any tube: the real system left F, or t is past the
 horizon). The a_NN test above still applies first. Otherwise the shield plays pi_k(s, i) for the box B^k_i
@@ -104,6 +110,13 @@ class _Tube:
         self.hull_lo = np.minimum.accumulate(boxes[..., 0], axis=0).tolist()
         self.hull_hi = np.maximum.accumulate(boxes[..., 1], axis=0).tolist()
         self.ok_rows = (np.asarray(verified.box_loss, dtype=float) == 0.0).tolist()
+        H = ctrl.horizon
+        self.wrap = verified.wrap
+        if self.wrap is not None and not (isinstance(self.wrap, (int, np.integer)) and 1 <= self.wrap <= H
+                                          and self.ok_rows[self.wrap]):
+            raise ConfigError(f"a tube's wrap must be the index of one of its safe boxes 1..{H}, got {self.wrap!r}")
+        #: exclusive bound on the box indices beyond the time rule: all H+1 boxes of a looped tube
+        self.all_boxes = H + 1 if self.wrap is not None else 0
         coords = verified.coords
         self.ident = coords.identity
         self.T = coords.T
@@ -172,6 +185,8 @@ class Shield:
         # [-lo, hi] against [-B_lo, B_hi]: one comparison tests both sides (negation is exact)
         self._neg_lo_hi = np.ascontiguousarray(np.concatenate([-self.box_lo, self.box_hi], axis=-1))
         self.target_ok = np.stack([np.asarray(v.box_loss, dtype=float) == 0.0 for v in checked])   # (K, H+1)
+        self.looped = np.array([tb.wrap is not None for tb in self._tubes])           # (K,): admissible at any t
+        self._any_loop = bool(self.looped.any())
         self.enclosure = PointEnclosure(model, state_clip)
         self.policy = None if policy is None else as_batch_policy(policy, model.n_action)
         self.landing: tuple[int, int] | None = None
@@ -198,6 +213,11 @@ class Shield:
     def n_tubes(self) -> int:
         return len(self._tubes)
 
+    @property
+    def n_looped(self) -> int:
+        """Tubes whose last box maps back into the tube (usable at every time, docs/shield.md)."""
+        return int(self.looped.sum())
+
     def reset_stats(self) -> None:
         self.stats = ShieldStats()
 
@@ -222,7 +242,7 @@ class Shield:
         lo, hi = self.enclosure.bounds(s, a)
         tube = self._tubes[prefer]
         known = None
-        if likely < j and tube.ok_rows[likely]:
+        if likely < max(j, tube.all_boxes) and tube.ok_rows[likely]:
             zlo, zhi = tube.z_point(lo, hi)
             if tube.in_box(likely, zlo, zhi):
                 return prefer, likely
@@ -231,20 +251,21 @@ class Shield:
 
     def _search(self, lo: list, hi: list, j: int, prefer: int, targets: bool,
                 known: tuple[list, list] | None = None) -> tuple[int, int] | None:
-        """(tube, index) of a box B^k_i, i < j (a target box when ``targets``), that contains the enclosure of
-        T_k [lo, hi]: tube ``prefer`` if it has one, else the first; the largest index in the tube. Tubes whose
-        hull of B_0..B_{j-1} does not contain the set are skipped without numpy. ``known``: the enclosure in
-        tube ``prefer``'s coordinates, when already computed."""
+        """(tube, index) of a box B^k_i, i < j (any i in a looped tube; a target box when ``targets``), that
+        contains the enclosure of T_k [lo, hi]: tube ``prefer`` if it has one, else the first; the largest index
+        in the tube. Tubes whose hull of their admissible boxes does not contain the set are skipped without
+        numpy. ``known``: the enclosure in tube ``prefer``'s coordinates, when already computed."""
         own = None
-        rows, tubes = [], []
+        rows, tubes, limits = [], [], []
         for k, tb in enumerate(self._tubes):
+            jk = max(j, tb.all_boxes)
             if tb.ident:
                 zlo, zhi = lo, hi
             elif k == prefer and known is not None:
                 zlo, zhi = known
             else:
                 zlo, zhi = interval_matvec_point(tb.Tc, lo, hi)
-            if not tb.in_hull(j - 1, zlo, zhi):
+            if not tb.in_hull(jk - 1, zlo, zhi):
                 continue
             if tb.ident:
                 if own is None:
@@ -253,12 +274,16 @@ class Shield:
             else:
                 rows.append([-x for x in zlo] + zhi)
             tubes.append(k)
+            limits.append(jk)
         if not tubes:
             return None
         idx = np.array(tubes)
-        fits = (np.array(rows)[:, None] <= self._neg_lo_hi[idx, :j]).all(axis=-1)
+        J = max(limits)
+        fits = (np.array(rows)[:, None] <= self._neg_lo_hi[idx, :J]).all(axis=-1)
+        if min(limits) < J:
+            fits &= np.arange(J)[None] < np.array(limits)[:, None]
         if targets:
-            fits &= self.target_ok[idx, :j]
+            fits &= self.target_ok[idx, :J]
         hit = self._pick(fits, tubes.index(prefer) if prefer in tubes else 0)
         return None if hit is None else (tubes[hit[0]], hit[1])
 
@@ -292,8 +317,10 @@ class Shield:
         st.tube_switches += int(found and k != prefer)
         tube = self._tubes[k]
         z = s if tube.ident else tube.T @ s
-        action = np.minimum(np.maximum(tube.Kz[i] @ z + tube.bz[i], self.low), self.high)
-        self.landing = self._landing(s, action, j, k, min(i + 1, j - 1)) if found else None
+        g = min(i, self.H - 1)                     # i = H only in a looped tube: its last gain leads to B_wrap
+        action = np.minimum(np.maximum(tube.Kz[g] @ z + tube.bz[g], self.low), self.high)
+        nxt = i + 1 if i < self.H else tube.wrap
+        self.landing = self._landing(s, action, j, k, min(nxt, max(j, tube.all_boxes) - 1)) if found else None
         if found and self.landing is None:
             # the boxes are inductive for the exact action K T s + b; the double one differs by rounding
             st.unproven_fallbacks += 1
@@ -304,13 +331,14 @@ class Shield:
         return action, True
 
     def _containing(self, s: np.ndarray, i_max: int, prefer: int) -> tuple[int, int, bool]:
-        """(tube, index, found): the largest i <= i_max with s in B^k_i, tube ``prefer`` first, then the first tube
-        with one; (nearest box, False) when s is in no admissible box of any tube."""
+        """(tube, index, found): the largest i <= i_max (i <= H in a looped tube) with s in B^k_i, tube ``prefer``
+        first, then the first tube with one; (nearest box, False) when s is in no admissible box of any tube."""
         sl = s.tolist()
         tube = self._tubes[prefer]
         zlo, zhi = tube.z_point(sl, sl)
-        if tube.in_box(i_max, zlo, zhi):
-            return prefer, i_max, True     # the largest admissible index of the preferred tube
+        top = self.H if tube.wrap is not None else i_max
+        if tube.in_box(top, zlo, zhi):
+            return prefer, top, True     # the largest admissible index of the preferred tube
         hit = self._search(sl, sl, i_max + 1, prefer, False, (zlo, zhi))
         if hit is not None:
             return hit[0], hit[1], True
@@ -318,15 +346,15 @@ class Shield:
         return int(k[0]), int(i[0]), False
 
     def _nearest(self, S: np.ndarray, i_max: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(tube, index) of the nearest box B^k_i, i <= i_max, in width-normalised infinity distance (ties: the
-        largest i, then the first tube)."""
+        """(tube, index) of the nearest box B^k_i, i <= i_max (any i in a looped tube), in width-normalised
+        infinity distance (ties: the largest i, then the first tube)."""
         H1 = self.H + 1
         d = np.empty((len(S), len(self._tubes), H1))
         for k, tube in enumerate(self._tubes):
             Z = S if tube.ident else S @ tube.T.T
             gap = np.maximum(np.maximum(self.box_lo[k][None] - Z[:, None], Z[:, None] - self.box_hi[k][None]), 0.0)
             d[:, k] = np.max(gap / self._width[k][None], axis=-1)
-        d = np.where(np.arange(H1)[None, None] <= i_max[:, None, None], d, np.inf)
+        d = np.where((np.arange(H1)[None, None] <= i_max[:, None, None]) | self.looped[None, :, None], d, np.inf)
         # flatten with the index reversed inside each tube: argmin then prefers the largest i, then the first tube
         flat = d[:, :, ::-1].transpose(0, 2, 1).reshape(len(S), -1)
         best = np.argmin(flat, axis=1)
@@ -335,8 +363,8 @@ class Shield:
 
     # ------------------------------------------------------------------ many states
     def _fits_batch(self, lo: np.ndarray, hi: np.ndarray, upto: np.ndarray, J: int, targets: bool) -> np.ndarray:
-        """(B, K, J): [lo_b, hi_b] (in s) lies, in tube k's coordinates, in box i <= upto_b of tube k (a target
-        box when ``targets``)."""
+        """(B, K, J): [lo_b, hi_b] (in s) lies, in tube k's coordinates, in box i <= upto_b (any i < J in a looped
+        tube) of tube k (a target box when ``targets``)."""
         out = np.empty((lo.shape[0], len(self._tubes), J), dtype=bool)
         for k, tube in enumerate(self._tubes):
             zlo, zhi = tube.z_batch(lo, hi)
@@ -344,13 +372,13 @@ class Shield:
                          & np.all(zhi[:, None] <= self.box_hi[k][None, :J], axis=-1))
             if targets:
                 out[:, k] &= self.target_ok[k][None, :J]
-        return out & (np.arange(J)[None, None] <= upto[:, None, None])
+        return out & ((np.arange(J)[None, None] <= upto[:, None, None]) | self.looped[None, :, None])
 
     def batch(self, states: Any, t: Any, proposed: Any = None) -> tuple[np.ndarray, np.ndarray]:
         """Shield B states at once; ``t`` an int or (B,) ints. Returns actions (B, m) and intervened (B,).
 
         The same rules as one step, without a remembered tube: a fallback uses the first tube with an admissible
-        box that contains the state (its largest such index)."""
+        box that contains the state (its largest such index; a looped tube's B_H plays its gain of step H-1)."""
         start = (time.perf_counter(), time.process_time())
         S = np.asarray(states, dtype=float)
         B = S.shape[0]
@@ -364,7 +392,7 @@ class Shield:
         A = np.clip(A, self.low, self.high)
         lo, hi = self.enclosure.batch(S, A)
         jt = np.minimum(t + 1, self.H)
-        J = int(jt.max()) + 1  # only boxes that some state may target
+        J = self.H + 1 if self._any_loop else int(jt.max()) + 1  # only boxes that some state may target
         fits = self._fits_batch(lo, hi, jt, J, True).any(axis=(1, 2))
         i_max = np.minimum(t, self.H - 1)
         need = ~fits
@@ -374,7 +402,8 @@ class Shield:
         rows = np.flatnonzero(need)
         if rows.size:
             Sn, i_n = S[rows], i_max[rows]
-            inside = self._fits_batch(Sn, Sn, i_n, int(i_n.max()) + 1, False)     # (b, K, I)
+            I = self.H + 1 if self._any_loop else int(i_n.max()) + 1
+            inside = self._fits_batch(Sn, Sn, i_n, I, False)     # (b, K, I)
             has_k = inside.any(axis=2)
             has = has_k.any(axis=1)
             k_fb = np.argmax(has_k, axis=1)                                   # the first tube with a box
@@ -389,7 +418,7 @@ class Shield:
                 sel = k_fb == k
                 if sel.any():
                     Zk = Sn[sel] if tube.ident else Sn[sel] @ tube.T.T
-                    fallback[sel] = tube.controller_z(Zk, i_fb[sel])
+                    fallback[sel] = tube.controller_z(Zk, np.minimum(i_fb[sel], self.H - 1))
             actions[rows] = fallback
             outside[rows] = out
             check = np.flatnonzero(has)

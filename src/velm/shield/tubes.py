@@ -7,7 +7,8 @@ The inductive checks of all tubes are one batched reachability call (element (k,
 gain of step i of tube k; the elements of a batch are independent and bit-identical to single calls), per group
 of tubes that share their coordinates and reachability options (a transformed model is built per coordinate
 system; tubes in the state's own coordinates all share one call). The verdict of each tube is the one
-``VerifiedController.recheck`` gives it.
+``VerifiedController.recheck`` gives it, and so is its loop (``wrap``): found afresh for the new model, one
+reachability step from B_H per kept tube, and None when the new model no longer maps B_H back into the tube.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from velm.control.distill import VerifiedController
-from velm.control.inductive import box_losses, clip_excess
+from velm.control.inductive import box_losses, clip_excess, terminal_wrap
 from velm.reach.options import Status
 
 __all__ = ["Recheck", "recheck_tubes"]
@@ -99,7 +100,9 @@ def recheck_tubes(tubes: Sequence[VerifiedController], model, spec, *,
             if np.any(loss[1:] > 0):
                 reasons[k] = f"boxes {(np.flatnonzero(loss[1:] > 0) + 1).tolist()[:10]} are not inside the safe set"
             else:
-                kept.append(replace(v, box_loss=loss, checked=True))
+                wrap = terminal_wrap(model, v.controller_z, v.boxes, loss,
+                                     {**asdict(v.reach), "state_clip": state_clip}, v.coords)
+                kept.append(replace(v, box_loss=loss, checked=True, wrap=wrap))
                 kept_index.append(k)
                 continue
         dropped.append((k, reasons[k]))
