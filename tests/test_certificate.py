@@ -221,3 +221,54 @@ def test_the_checker_does_not_load_the_verifier(tmp_path):
                    "velm.expr", "velm.model"):
         assert not any(m == banned or m.startswith(banned + ".") for m in loaded), (banned, sorted(loaded))
     assert "velm.certificate.checker" in loaded and "numba" not in loaded and "torch" not in loaded
+
+
+def _loop_certificate(expr: str, boxes: list, wrap) -> dict:
+    """x' = expr(x, u) with u = 0 (K = 0, b = 0) over two steps, claiming that F(B_2) lies in B_wrap."""
+    h = float.hex
+    return {"format": "velm.Certificate/1", "benchmark": "loop", "epoch": None, "state_names": ["x"],
+            "action_names": ["u"], "horizon": 2, "action_box": {"low": [h(-1.0)], "high": [h(1.0)]},
+            "state_clip": None, "initial_box": [[h(-1.0), h(1.0)]],
+            "model": {"expressions": [expr], "eps": [h(0.0)], "delta": None, "confidence": None,
+                      "evidence": None},
+            "safety_formula": "abs(x) <= 4",
+            "coordinates": {"identity": True, "T": [[h(1.0)]], "T_inverse": [["1"]]},
+            "controller": {"K": [[[h(0.0)]]] * 2, "b": [[h(0.0)]] * 2},
+            "boxes": [[[h(lo), h(hi)]] for lo, hi in boxes], "wrap": wrap,
+            "claims": [{"id": k} for k in ("initial", "inverse", "step", "safe")
+                       + (("loop",) if wrap is not None else ())]}
+
+
+def test_the_loop_claim_is_proved_tight_and_refused_when_it_fails():
+    # x' = x: F(B_2) = B_2, inside B_1 = [-1, 1] exactly; one ulp more on B_2 and the loop into B_1 fails
+    # while every step still holds (F(B_1) = B_1 is inside the wider B_2)
+    same = [(-1.0, 1.0)] * 3
+    assert check(_loop_certificate("x + u", same, 1)).ok
+    wider = same[:2] + [(-1.0, math.nextafter(1.0, 2.0))]
+    assert check(_loop_certificate("x + u", wider, 2)).ok
+    claim, msg = _failing(_loop_certificate("x + u", wider, 1))
+    assert claim == "loop" and "B_1" in msg and "wrap" in msg
+    # x' = 2 x: boxes [-1, 1], [-2, 2], [-4, 4] are inductive, F(B_2) = [-8, 8] is in no box
+    growing = [(-1.0, 1.0), (-2.0, 2.0), (-4.0, 4.0)]
+    assert check(_loop_certificate("2*x + u", growing, None)).ok
+    assert _failing(_loop_certificate("2*x + u", growing, 2))[0] == "loop"
+
+
+def test_a_loop_claim_and_its_wrap_come_together():
+    same = [(-1.0, 1.0)] * 3
+    no_claim = _loop_certificate("x + u", same, 2)
+    no_claim["claims"] = [c for c in no_claim["claims"] if c["id"] != "loop"]
+    no_wrap = _loop_certificate("x + u", same, 2)
+    no_wrap["wrap"] = None
+    for bad in (no_claim, no_wrap, *(_loop_certificate("x + u", same, w) for w in (0, 3, True, "2", 1.0))):
+        with pytest.raises(CertificateError):
+            check(bad)
+
+
+def test_a_looped_controller_writes_its_loop_claim(certificates):
+    looped = {k: c for k, c in certificates.items() if c.get("wrap") is not None}
+    assert looped, "none of the verified controllers is looped"
+    for name, cert in looped.items():
+        assert "loop" in {c["id"] for c in cert["claims"]}, name
+    for name, cert in certificates.items():
+        assert ("loop" in {c["id"] for c in cert["claims"]}) == (cert.get("wrap") is not None), name

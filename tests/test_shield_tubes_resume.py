@@ -37,7 +37,7 @@ def test_resume_keeps_the_tubes(tmp_path, monkeypatch):
     assert [e["kept"] for e in rechecks] == [tubes] and rechecks[0]["reach_calls"] >= 1
     with open(run_dir / "epochs.csv", newline="") as f:
         rows = list(csv.DictReader(f))
-    assert int(rows[2]["tubes"]) == len(tubes)
+    assert int(rows[2]["tubes"]) == len(tubes) and 0 <= int(rows[2]["looped"]) <= len(tubes)
     assert 0.0 <= float(rows[2]["network_share"]) <= 1.0
     shielded = [m for m in result.metrics if m["phase"] == "shielded" and int(m["epoch"]) == 2]
     assert len(shielded) == 2 and all(int(m["unsafe_steps"]) == 0 for m in shielded)

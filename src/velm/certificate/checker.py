@@ -21,6 +21,8 @@ How each claim is re-proved (the claims are listed in :data:`velm.certificate.sc
   centred form's width of the first output that is not inside (width of its slope times the side's width);
   without a slope, the widest side relative to B_i.
   The choice of side only decides how fast the check ends, never what it proves.
+- ``loop`` (a looped tube, one with a ``wrap`` index w): the same as a step claim over Z = B_H with the gain of
+  step H-1, into B_w.
 - ``clip i`` (transformed coordinates with a state clip): T^-1 B_i lies in the clip box, i = 1..H.
 - ``safe i``: the formula, read three-valued over the box T^-1 Z (true at every point, at none, undecided),
   is true for Z = B_i, i = 1..H, with the same bisection when undecided.
@@ -174,8 +176,12 @@ class _Certificate:
         self.K = _array(c["K"], (H, m, n), "controller.K", _num)
         self.b = _array(c["b"], (H, m), "controller.b", _num)
         self.boxes = self._boxes(d["boxes"], (H + 1, n, 2), "boxes")
+        self.wrap = d.get("wrap")
+        if self.wrap is not None and not (isinstance(self.wrap, int) and not isinstance(self.wrap, bool)
+                                          and 1 <= self.wrap <= H):
+            raise CertificateError(f"wrap must be null or a box index 1..{H}, got {self.wrap!r}")
         expected = {"inverse", "initial", "step", "safe"} | ({"clip"} if self.clip and not self.identity else set()) \
-            | ({"model"} if self.evidence is not None else set())
+            | ({"model"} if self.evidence is not None else set()) | ({"loop"} if self.wrap is not None else set())
         listed = {c.get("id") for c in d["claims"]}
         if listed != expected:
             raise CertificateError(f"the certificate lists the claims {sorted(map(str, listed))}; one with "
@@ -243,6 +249,11 @@ class _Prover:
             why = self.prove(c.boxes[i], lambda Z, i=i: self.step(Z, i))
             if why:
                 return f"step {i}", f"F(B_{i}, pi(., {i})) + [-eps, eps] is not inside B_{i + 1}: {why}"
+        if c.wrap is not None:
+            why = self.prove(c.boxes[c.H], lambda Z: self.step(Z, c.H - 1, c.wrap))
+            if why:
+                return "loop", (f"F(B_{c.H}, pi(., {c.H - 1})) + [-eps, eps] is not inside B_{c.wrap} (the tube's "
+                                f"wrap): {why}")
         for i in range(1, c.H + 1):
             if c.clip is not None and not c.identity:
                 X = _matvec(self.Tinv, c.boxes[i])
@@ -319,8 +330,10 @@ class _Prover:
                 stack.append((Z[:j] + [half] + Z[j + 1:], depth + 1))
         return None
 
-    def step(self, Z: list[Iv], i: int) -> tuple[str, list[float] | None] | None:
+    def step(self, Z: list[Iv], i: int, target: int | None = None) -> tuple[str, list[float] | None] | None:
+        """None when F(Z, pi(., i)) + [-eps, eps] lies in B_target (default B_{i+1}), else a reason and weights."""
         c = self.c
+        target = i + 1 if target is None else target
         centre = [((z.lo + z.hi) / 2).mid() for z in Z]
         zs = [Slope(z, iv_point(m), u) for z, m, u in zip(Z, centre, self.units)]
         xs = zs if c.identity else [_linear(row, zs) for row in self.Tinv]
@@ -334,14 +347,14 @@ class _Prover:
             env[name] = a
         fs = [value(e, env) for e in c.exprs]
         ys = fs if c.identity else [_linear(row, fs) for row in self.T]
-        nxt = c.boxes[i + 1]
+        nxt = c.boxes[target]
         for k, (y, noise, b) in enumerate(zip(ys, self.noise, nxt)):
             out = y.enclosure(Z, centre) + noise
             if c.identity and c.clip is not None:
                 lo, hi = c.clip[k].lo, c.clip[k].hi
                 out = Iv(max(min(out.lo, hi), lo), max(min(out.hi, hi), lo))
             if not out.inside(b):
-                return (f"{self.coord_names[k]} reaches [{_show(out.lo)}, {_show(out.hi)}], B_{i + 1} is "
+                return (f"{self.coord_names[k]} reaches [{_show(out.lo)}, {_show(out.hi)}], B_{target} is "
                         f"[{_show(b.lo)}, {_show(b.hi)}]"), y.excess_weights(Z)
         return None
 

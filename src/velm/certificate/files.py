@@ -50,8 +50,9 @@ def to_dict(card, model, verified, epoch: int | None = None) -> dict:
     if all(k in meta for k in ("n_holdout", "beta", "max_residual")) and model.delta is not None:
         evidence = {"held_out": int(meta["n_holdout"]), "beta": _hex(meta["beta"]),
                     "max_residual": _hexes(meta["max_residual"])}
+    wrap = getattr(verified, "wrap", None)
     claims = [k for k in CLAIMS if (k != "clip" or (clip is not None and not coords.identity))
-              and (k != "model" or evidence is not None)]
+              and (k != "model" or evidence is not None) and (k != "loop" or wrap is not None)]
     return {
         "format": FORMAT,
         "benchmark": card.name,
@@ -69,6 +70,7 @@ def to_dict(card, model, verified, epoch: int | None = None) -> dict:
         "coordinates": {"identity": bool(coords.identity), "T": _hexes(coords.T), "T_inverse": tinv},
         "controller": {"K": _hexes(ctrl.K), "b": _hexes(ctrl.b)},
         "boxes": _hexes(verified.boxes),
+        "wrap": None if wrap is None else int(wrap),
         "claims": [{"id": k, "statement": CLAIMS[k]} for k in claims],
         "verifier": {"reach": asdict(verified.reach), "imitation_loss": float(verified.imitation_loss),
                      "seconds": float(verified.seconds)},

@@ -11,7 +11,8 @@ __all__ = ["FORMAT", "CLAIMS", "CertificateError"]
 FORMAT = "velm.Certificate/1"
 
 #: the claims a certificate makes, by id (``clip`` only for boxes in
-#: transformed coordinates with a state clip; ``model`` only where the learner recorded its held-out statistics)
+#: transformed coordinates with a state clip; ``model`` only where the learner recorded its held-out statistics;
+#: ``loop`` only for a looped tube, one with a ``wrap`` index)
 CLAIMS = {
     "model": "each eps_k is at least the largest held-out residual the learner recorded, and delta_M = "
              "min(1, n ln(n / beta) / N) and confidence = 1 - beta for its N held-out transitions (to 1e-12)",
@@ -19,6 +20,8 @@ CLAIMS = {
     "initial": "B_0 contains T x for every x in the initial box",
     "step": "for every i < H, z in B_i and e in [-eps, eps]: T g(f(T^-1 z, clip_A(K_i z + b_i)) + e) is in B_{i+1}, "
             "where clip_A is the action box and g the state clip in untransformed coordinates (T = I), else none",
+    "loop": "for every z in B_H and e in [-eps, eps]: T g(f(T^-1 z, clip_A(K_{H-1} z + b_{H-1})) + e) is in "
+            "B_w, w = wrap (1 <= w <= H): the last gain leads from the last box back into the tube",
     "clip": "for every i >= 1, T^-1 B_i lies inside the state clip box (so clip_S is the identity there)",
     "safe": "for every i >= 1, the safety formula holds at every x = T^-1 z with z in B_i",
 }

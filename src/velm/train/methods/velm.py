@@ -161,6 +161,7 @@ class Velm(Method):
         if result.time_capped:
             row["note"] = f"distillation stopped by the wall-clock safety net; {row.get('note', '')}"[:240]
         row["tubes"] = len(self.tubes)
+        row["looped"] = sum(v.wrap is not None for v in self.tubes)   # tubes usable at every time
         return row
 
     # ------------------------------------------------------------------ the tubes
