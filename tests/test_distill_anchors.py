@@ -46,6 +46,17 @@ def test_anchor_repairs_an_unverifiable_least_squares_start(pendulum):
     assert res.safety_loss == 0.0
 
 
+def test_pure_anchors_left_out_of_the_ranked_budget_are_a_last_resort(pendulum):
+    # no ranked check at all (anchor_checks=0) and no time-switched start: only the last resort can verify,
+    # and it is a pure closed-loop anchor (not a constant action)
+    card, model = pendulum
+    res = approximate_card(card, model, destabilising, max_iters=3, anchor_checks=0, switch_fractions=(),
+                           constant_anchors=False)
+    assert res.verified, res.reason
+    assert res.start.startswith("anchor LQR"), res.start
+    assert res.start_stats["checked"] >= 1 and res.safety_loss == 0.0
+
+
 @pytest.fixture(scope="module")
 def acc_real_noise():
     card = vb.card("acc")

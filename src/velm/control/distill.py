@@ -682,6 +682,10 @@ class _Problem:
         A_ls = closed_loop_matrix(self.model, K[0], b[0], self.init_box.mean(axis=1), self.low, self.high)
         refs = (modal_coordinates(A_ls), *(p.coords for p in self.priors[:1] if not p.coords.identity))
         to_check = [i for i in order if not (i == 0 and stats["checked"])][:cfg.anchor_checks]
+        # the pure closed-loop anchors the ranked budget left out, then the constant ones: a last resort, checked
+        # only while nothing verified (a network that moves the blends' ranking must not lose a verifiable anchor)
+        pure = [i for i in order if labels[i][1] == 1.0 and labels[i][0] >= 0 and i not in to_check]
+        last = pure + last
         # the sweeps in the original coordinates of all candidates to check: ONE batched sweep
         pre = self._sweep(K[to_check], b[to_check], ident, stop_at_violation=True) if to_check else None
         found: tuple | None = None     # (imitation loss, index, sets, coords) of the best verified candidate
