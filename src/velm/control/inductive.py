@@ -166,6 +166,18 @@ def _inflate(box: np.ndarray, rel: float = 1e-9) -> np.ndarray:
         return np.stack([box[..., 0] - pad, box[..., 1] + pad], axis=-1)
 
 
+def _in_coordinates(model, options: dict | None, coords: Coordinates | None) -> tuple[Any, dict, Any]:
+    """(model, reach options, state clip) for one-step checks of boxes in ``coords``: in transformed coordinates
+    the z-model (with its Jacobian) and no clip in the options (the caller tests the boxes against the clip)."""
+    options = dict(options or {})
+    if coords is None or coords.identity:
+        return model, options, None
+    clip = options.pop("state_clip", None)
+    zmodel = coords.model(model)
+    options["jacobian"] = coords.jacobian(zmodel)
+    return zmodel, options, clip
+
+
 def check_inductive(model, controller, boxes: np.ndarray, options: dict | None = None,
                     coords: Coordinates | None = None) -> tuple[bool, np.ndarray]:
     """One batched sound check that F(B_i, pi_theta(., i)) is inside B_{i+1} for i = 0..H-1.
@@ -175,13 +187,7 @@ def check_inductive(model, controller, boxes: np.ndarray, options: dict | None =
     the gain of step i.
     """
     reach_batch = _reach_batch()
-    options = dict(options or {})
-    clip = None
-    if coords is not None and not coords.identity:
-        clip = options.pop("state_clip", None)
-        zmodel = coords.model(model)
-        options["jacobian"] = coords.jacobian(zmodel)
-        model = zmodel
+    model, options, clip = _in_coordinates(model, options, coords)
     boxes = np.asarray(boxes, dtype=float)
     H = controller.horizon
     if boxes.shape[0] != H + 1:
@@ -204,13 +210,7 @@ def _loop_targets(model, controller, boxes: np.ndarray, box_loss: np.ndarray, la
                   last_loss: np.ndarray, options: dict | None, coords: Coordinates | None) -> list[int | None]:
     """For each candidate last box L (F, n, 2) of the tube B_0..B_{H-1}, L: the largest w in 1..H with
     F(L, pi_theta(., H-1)) inside B_w (B_H = L) and B_w safe, or None. One batched reachability call."""
-    options = dict(options or {})
-    clip = None
-    if coords is not None and not coords.identity:
-        clip = options.pop("state_clip", None)
-        zmodel = coords.model(model)
-        options["jacobian"] = coords.jacobian(zmodel)
-        model = zmodel
+    model, options, clip = _in_coordinates(model, options, coords)
     H = controller.horizon
     F = len(lasts)
     res = _reach_batch()(model, np.repeat(controller.K[H - 1:H, None], F, axis=0),
