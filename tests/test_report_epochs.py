@@ -34,7 +34,8 @@ def test_verification_rows_count_epochs_after_the_random_phase():
     assert row["imitation_loss"] == "1" and row["b0_widened"] == "0.05"
     assert row["tubes"] == "0.75" and row["network_share"] == "0.467" and row["looped"] == "1"
     text = "\n".join(verification_lines([row]))
-    assert "| pendulum | 4 | 2 | least squares 1, anchor 1, earlier tube 1, none 1 | 1 | 0.05 | 0.75 | 1 | 0.467 |" in text
+    assert ("| pendulum | 4 | 2 | least squares 1, anchor 1, earlier tube 1, none 1 | 1 | 0.05 | 0.75 | 1 | 0.467 |"
+            in text)
 
 
 def test_cells_without_the_newer_columns_show_a_dash():

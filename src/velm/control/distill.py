@@ -100,7 +100,7 @@ class DistillConfig:
     # first); the largest that verifies is kept, so that the shield's tube has room around the network's path
     # (a point X_0 otherwise gives a tube of width ~eps). () keeps B_0 = X_0.
     widen: tuple[float, ...] = (0.2, 0.1, 0.05, 0.02, 0.01, 0.005, 0.002, 1e-3, 5e-4, 2e-4, 1e-4)
-    # looped tubes (velm addition, docs/shield.md): when the last gain does not map B_H back into the tube, B_H
+    # looped tubes (velm addition, docs/shield-tubes.md): when the last gain does not map B_H back into the tube, B_H
     # is grown about its centre by these factors (smallest first) and the first grown box that is safe and
     # maps into the tube replaces it; () only tests the box as swept
     loop_growth: tuple[float, ...] = (1.5, 2.0, 3.0, 5.0, 8.0)

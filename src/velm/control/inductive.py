@@ -244,7 +244,8 @@ def terminal_wrap(model, controller, boxes: np.ndarray, box_loss: np.ndarray, op
     One sound reachability step from the last box with the last gain (the same call as one element of
     :func:`check_inductive`; ``controller`` acts on the coordinates of the boxes). Such a w closes the tube into a
     loop: from B_H the controller's last gain leads back into B_w, so the fallback never runs out of boxes and a
-    state in any box of the tube can be kept in the tube's safe boxes for ever (docs/shield.md, "Looped tubes")."""
+    state in any box of the tube can be kept in the tube's safe boxes for ever (docs/shield-tubes.md, "Looped
+    tubes")."""
     boxes = np.asarray(boxes, dtype=float)
     H = controller.horizon
     if boxes.shape[0] != H + 1:

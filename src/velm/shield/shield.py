@@ -19,7 +19,7 @@ state was last proven to enter (``landing``), if s is in one of its admissible b
 the list that has one. Each tube's boxes are inductive, F(B^k_i, pi_k(., i)) inside B^k_{i+1} (and
 F(B^k_H, pi_k(., H-1)) inside B^k_w for a looped one), so the fallback keeps the state inside the tube it uses.
 
-Lemma 1 with several tubes (docs/shield.md states it in full): the invariant is "s_t lies in some box B^k_i with
+Lemma 1 with several tubes (docs/shield-tubes.md states it in full): the invariant is "s_t lies in some box B^k_i with
 i <= t of some tube k, or in any box of a looped tube". It holds at t = 0 (B^k_0 is the initial box); an
 accepted a_NN keeps it by the accept rule (the next state lies in a B^k_j, j <= t+1, or in a looped tube's
 box); a fallback keeps it by inductiveness (the next state lies in B^k_{i+1}, i+1 <= t+1, or in a box of the
