@@ -264,3 +264,25 @@ def test_a_read_only_file_system_is_a_clear_error(tiny_fs):
     assert res.returncode == 2 and "Read-only file system" in res.stdout, res.stdout + res.stderr
     res = _cli("train", "pendulum", "--out", str(tiny_fs), "--set", "real_episodes=1", "--set", "random_episodes=1")
     assert res.returncode == 2 and "not writable" in res.stdout, res.stdout + res.stderr
+
+
+def test_rows_of_a_run_written_by_an_older_velm_follow_its_header(tmp_path, caplog):
+    """A resumed run whose epochs.csv predates a column (here ``looped``) gets rows in its own column order:
+    nothing shifts under the old header, and the column it lacks is named in a warning."""
+    from velm.train.rundir import EPOCH_COLUMNS
+    rd = RunDir.create_at(tmp_path / "old")
+    old = [c for c in EPOCH_COLUMNS if c != "looped"]
+    (rd.path / "epochs.csv").write_text(",".join(old) + "\n")
+    fresh = RunDir(rd.path)                      # as a resume opens it
+    with caplog.at_level("WARNING"):
+        fresh.append_epoch({"epoch": 1, "tubes": 2, "looped": 1, "network_share": 0.75, "note": "x"})
+        fresh.append_epoch({"epoch": 2, "tubes": 1, "looped": 0, "network_share": 0.5})
+    rows = fresh.rows("epochs.csv")
+    assert list(rows[0]) == old
+    assert [(r["epoch"], r["tubes"], r["network_share"]) for r in rows] == [("1", "2", "0.75"), ("2", "1", "0.5")]
+    assert rows[0]["note"] == "x"
+    assert sum("looped" in m for m in caplog.messages) == 1
+    # a file with the current header gets every column
+    new = RunDir.create_at(tmp_path / "new")
+    new.append_epoch({"epoch": 1, "looped": 1})
+    assert new.rows("epochs.csv")[0]["looped"] == "1"

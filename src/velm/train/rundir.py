@@ -13,6 +13,7 @@ import csv
 import datetime as _dt
 import io
 import json
+import logging
 import os
 import platform
 import re
@@ -21,6 +22,8 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from velm.errors import ConfigError, RunDirectoryError
+
+log = logging.getLogger(__name__)
 
 __all__ = ["RunDir", "METRICS_COLUMNS", "EPOCH_COLUMNS", "versions", "json_default"]
 
@@ -108,6 +111,8 @@ class RunDir:
 
     def __init__(self, path: Path):
         self.path = Path(path)
+        self._headers: dict[str, list[str]] = {}    # the header each CSV file was created with
+        self._warned: set[str] = set()
         try:
             for sub in ("models", "controllers", "checkpoint", "plots"):
                 (self.path / sub).mkdir(parents=True, exist_ok=True)
@@ -208,13 +213,33 @@ class RunDir:
         return d
 
     # ------------------------------------------------------------------ rows
+    def _header(self, name: str, columns: list[str]) -> list[str]:
+        """The columns of ``name`` as its first line names them (``columns`` for a missing or empty file)."""
+        if name not in self._headers:
+            try:
+                with open(self.path / name, newline="") as f:
+                    first = f.readline()
+            except OSError:
+                first = ""
+            self._headers[name] = next(csv.reader([first])) if first.strip() else list(columns)
+        return self._headers[name]
+
     def _append(self, name: str, columns: list[str], row: Mapping[str, Any]) -> None:
         unknown = set(row) - set(columns)
         if unknown:
             raise ConfigError(f"{name}: unknown column(s) {sorted(unknown)}")
+        # a run created by an older velm (resumed here) keeps its file's columns: rows follow its header, never
+        # shifted under it; a column the file lacks is not written (the checkpoint's byte counts forbid
+        # rewriting the header)
+        header = self._header(name, columns)
+        missing = [k for k in columns if k not in header and row.get(k, "") != ""]
+        if missing and name not in self._warned:
+            self._warned.add(name)
+            log.warning("%s was written by an older velm without the column(s) %s; they are not recorded", name,
+                        ", ".join(missing))
         buf = io.StringIO()
-        csv.DictWriter(buf, fieldnames=columns, lineterminator="\n").writerow(
-            {k: _fmt(row.get(k, "")) for k in columns}
+        csv.DictWriter(buf, fieldnames=header, lineterminator="\n").writerow(
+            {k: _fmt(row.get(k, "")) for k in header}
         )
         _append_line(self.path / name, buf.getvalue())
 
@@ -245,6 +270,7 @@ class RunDir:
         except OSError:
             dropped = 0
         _atomic_write(self.path / name, ",".join(columns) + "\n")
+        self._headers[name] = list(columns)
         return dropped
 
     def event(self, kind: str, **data: Any) -> None:
