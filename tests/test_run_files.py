@@ -180,7 +180,7 @@ def _full_disk_after(monkeypatch, writes: int) -> None:
 
     import os
 
-    monkeypatch.setattr(rundir, "_atomic_write", failing(rundir._atomic_write))
+    monkeypatch.setattr(rundir, "atomic_write", failing(rundir.atomic_write))
     monkeypatch.setattr(rundir, "_append_line", failing(rundir._append_line))
     monkeypatch.setattr(man, "write_bytes", failing(man.write_bytes))
 

@@ -30,7 +30,7 @@ from typing import Any, Callable
 from velm.errors import ConfigError
 from velm.experiments.grid import Cell, Grid, check_workers, grid_from_dict, load_grid
 from velm.train.lock import DirectoryLock
-from velm.train.rundir import usable_root
+from velm.train.rundir import atomic_write, usable_root
 
 __all__ = ["run", "CellStatus", "CellOutcome", "ExperimentResult", "cell_finished", "cell_spec", "SPEC_FILE"]
 
@@ -113,9 +113,7 @@ def _stale_reason(cell: Cell, d: Path) -> str:
 
 
 def _write_spec(cell: Cell, d: Path) -> None:
-    tmp = d / f".{SPEC_FILE}.tmp"
-    tmp.write_text(json.dumps(cell_spec(cell), indent=1, sort_keys=True))
-    os.replace(tmp, d / SPEC_FILE)
+    atomic_write(d / SPEC_FILE, json.dumps(cell_spec(cell), indent=1, sort_keys=True))
 
 
 #: seconds between two checks of a worker that its driver is still alive
@@ -199,9 +197,7 @@ def _write_status(path: Path, outcomes: dict[str, CellOutcome], earlier: dict[st
         records[k] = old if keep else {**asdict(v), "status": v.status.value}
         if v.status is CellStatus.STALE:     # the finished run's record stays; why it is not the grid's is added
             records[k] = {**records[k], "stale": v.error}
-    tmp = path / ".status.json.tmp"
-    tmp.write_text(json.dumps(records, indent=2))
-    os.replace(tmp, path / "status.json")
+    atomic_write(path / "status.json", json.dumps(records, indent=2))
 
 
 def _local_backend(jobs: list[tuple[Cell, Path]], workers: int, submit_done: Callable):

@@ -25,7 +25,7 @@ from velm.errors import ConfigError, RunDirectoryError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["RunDir", "METRICS_COLUMNS", "EPOCH_COLUMNS", "versions", "json_default"]
+__all__ = ["RunDir", "METRICS_COLUMNS", "EPOCH_COLUMNS", "versions", "json_default", "atomic_write"]
 
 #: one row per REAL episode (model episodes never appear here)
 METRICS_COLUMNS = [
@@ -58,7 +58,8 @@ def _write_error(path: Path, exc: OSError) -> RunDirectoryError:
                              "the run's last checkpoint is kept, resume it once the directory is writable")
 
 
-def _atomic_write(path: Path, text: str) -> None:
+def atomic_write(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a fsynced temporary file and ``os.replace`` (never half written)."""
     tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
     try:
         with open(tmp, "w") as f:
@@ -161,7 +162,7 @@ class RunDir:
         try:
             rd = cls(p)
             for name, cols in (("metrics.csv", METRICS_COLUMNS), ("epochs.csv", EPOCH_COLUMNS)):
-                _atomic_write(p / name, ",".join(cols) + "\n")
+                atomic_write(p / name, ",".join(cols) + "\n")
             _append_line(p / "events.jsonl", "")
         except RunDirectoryError:
             import shutil
@@ -185,7 +186,7 @@ class RunDir:
         removed again, so that nothing without a configuration is left to resume."""
         d = {"config": dict(config), "versions": versions(), **(extra or {})}
         try:
-            _atomic_write(self.path / "config.json", json.dumps(d, indent=2))
+            atomic_write(self.path / "config.json", json.dumps(d, indent=2))
         except RunDirectoryError:
             if not (self.path / "checkpoint" / "manifest.json").exists():
                 import shutil
@@ -260,7 +261,7 @@ class RunDir:
         tail = data[size:]
         dropped = tail.count(b"\n") + (0 if not tail or tail.endswith(b"\n") else 1)
         if tail:
-            _atomic_write(self.path / name, data[:size].decode("utf-8"))
+            atomic_write(self.path / name, data[:size].decode("utf-8"))
         return dropped
 
     def reset_rows(self, name: str, columns: list[str]) -> int:
@@ -269,7 +270,7 @@ class RunDir:
             dropped = sum(1 for ln in (self.path / name).read_bytes().split(b"\n")[1:] if ln)
         except OSError:
             dropped = 0
-        _atomic_write(self.path / name, ",".join(columns) + "\n")
+        atomic_write(self.path / name, ",".join(columns) + "\n")
         self._headers[name] = list(columns)
         return dropped
 
@@ -283,13 +284,13 @@ class RunDir:
     def write_json(self, relpath: str, obj: Any) -> Path:
         p = self.path / relpath
         _mkdir(p.parent)
-        _atomic_write(p, json.dumps(obj, default=json_default))
+        atomic_write(p, json.dumps(obj, default=json_default))
         return p
 
     def write_text(self, relpath: str, text: str) -> Path:
         p = self.path / relpath
         _mkdir(p.parent)
-        _atomic_write(p, text)
+        atomic_write(p, text)
         return p
 
     def read_json(self, relpath: str) -> Any:
