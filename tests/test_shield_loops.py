@@ -66,13 +66,18 @@ def test_growing_boxes_have_no_loop_and_growing_B_H_finds_one():
     v = tube(ctrl, boxes)
     assert check_inductive(HALF, ctrl, v.boxes)[0]
     assert terminal_wrap(HALF, ctrl, v.boxes, v.box_loss) is None
-    grown, loss, wrap, calls = close_tube(HALF, ctrl, v.boxes, v.box_loss, SPEC, growth=(1.5, 3.0))
-    assert wrap == H and calls == 2 and loss[-1] == 0.0
+    grown, loss, wrap, was_grown = close_tube(HALF, ctrl, v.boxes, v.box_loss, SPEC, growth=(1.5, 3.0))
+    assert wrap == H and was_grown and loss[-1] == 0.0
     assert grown[-1, 0, 1] == pytest.approx(1.5 * boxes[-1, 1]) and np.array_equal(grown[:-1], v.boxes[:-1])
     assert check_inductive(HALF, ctrl, grown)[0] and terminal_wrap(HALF, ctrl, grown, loss) == H
     # no growth allowed: unchanged; a growth that would leave the safe set is refused
-    same, _, w, _ = close_tube(HALF, ctrl, v.boxes, v.box_loss, SPEC)
-    assert w is None and same is v.boxes
+    same, _, w, was_grown = close_tube(HALF, ctrl, v.boxes, v.box_loss, SPEC)
+    assert w is None and not was_grown and np.array_equal(same, v.boxes)
+    # a B_H that loops as swept is kept as it is, whatever the growth factors
+    looped = tube(controller(-0.5, 0.0), [[-0.2, 0.2]] + [[-1.0, 1.0]] * H)
+    kept, _, w, was_grown = close_tube(HALF, looped.controller_z, looped.boxes, looped.box_loss, SPEC,
+                                       growth=(1.5,))
+    assert w == H and not was_grown and np.array_equal(kept, looped.boxes)
     narrow = parse("-0.25 <= x <= 0.25", ["x"])
     assert close_tube(HALF, ctrl, v.boxes, v.box_loss, narrow, growth=(1.5, 3.0))[2] is None
 

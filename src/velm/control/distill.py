@@ -1026,10 +1026,10 @@ def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any,
                   f"max box loss {float(np.max(bl[1:])):.3g}); this indicates an inconsistent reachability result")
         return SynthesisFailure(reason, ctrl, float(np.max(bl[1:])), history, seconds, prob.reach_calls, iterations,
                                 start_label, start_stats, clock.tripped)
-    closed, closed_loss, wrap, calls = close_tube(model, ctrl_z, boxes, bl, spec, prob.reach_kw, coords,
+    closed, closed_loss, wrap, grown = close_tube(model, ctrl_z, boxes, bl, spec, prob.reach_kw, coords,
                                                   cfg.loop_growth)
-    prob.reach_calls += calls
-    if closed is not boxes:   # B_H was grown: the whole family is checked again before it is kept
+    prob.reach_calls += 1
+    if grown:   # B_H was grown: the whole family is checked again before it is kept
         ok, _ = check_inductive(model, ctrl_z, closed, prob.reach_kw, coords)
         prob.reach_calls += 1
         if ok and not np.any(box_losses(spec, coords.to_s(closed))[1:] > 0):

@@ -258,29 +258,33 @@ def terminal_wrap(model, controller, boxes: np.ndarray, box_loss: np.ndarray, op
 
 def close_tube(model, controller, boxes: np.ndarray, box_loss: np.ndarray, spec, options: dict | None = None,
                coords: Coordinates | None = None, growth: tuple[float, ...] = ()
-               ) -> tuple[np.ndarray, np.ndarray, int | None, int]:
-    """(boxes, box_loss, wrap, reach calls): the tube as it is when :func:`terminal_wrap` finds a loop, else with
-    B_H grown about its centre by the first factor of ``growth`` whose grown box is safe and loops.
+               ) -> tuple[np.ndarray, np.ndarray, int | None, bool]:
+    """(boxes, box_loss, wrap, grown): the tube as it is when its B_H loops (:func:`terminal_wrap`), else with B_H
+    grown about its centre by the first factor of ``growth`` whose grown box is safe and loops. The swept B_H and
+    all grown ones are checked in ONE batched reachability call.
 
     A grown B_H contains the old one, so F(B_{H-1}, pi_theta(., H-1)) inside B_H still holds and the family stays
     inductive; the caller re-checks it all the same. Returns the boxes unchanged (wrap None) when nothing loops."""
     boxes = np.asarray(boxes, dtype=float)
-    wrap = terminal_wrap(model, controller, boxes, box_loss, options, coords)
-    if wrap is not None or not growth or not np.all(np.isfinite(boxes)):
-        return boxes, box_loss, wrap, 1
+    loss = np.asarray(box_loss, dtype=float)
+    H = controller.horizon
+    if boxes.shape[0] != H + 1:
+        raise ReachError(f"need H+1 = {H + 1} boxes for a controller of horizon {H}, got {boxes.shape[0]}")
+    if not np.all(np.isfinite(boxes)):
+        return boxes, loss, None, False
     last = boxes[-1]
     c, r = (last[:, 0] + last[:, 1]) / 2, (last[:, 1] - last[:, 0]) / 2
     g = np.asarray(sorted(growth), dtype=float)[:, None]
-    lasts = np.stack([np.minimum(last[None, :, 0], c - g * r), np.maximum(last[None, :, 1], c + g * r)], axis=-1)
-    s_lasts = lasts if coords is None else coords.to_s(lasts)
-    last_loss = box_losses(spec, s_lasts)
-    found = _loop_targets(model, controller, boxes, np.asarray(box_loss, dtype=float), lasts, last_loss, options,
-                          coords)
-    for f, w in enumerate(found):
+    grown = np.stack([np.minimum(last[None, :, 0], c - g * r), np.maximum(last[None, :, 1], c + g * r)], axis=-1)
+    lasts = np.concatenate([last[None], grown])
+    grown_loss = box_losses(spec, grown if coords is None else coords.to_s(grown)) if len(grown) else np.zeros(0)
+    last_loss = np.concatenate([loss[H:], grown_loss])
+    found = _loop_targets(model, controller, boxes, loss, lasts, last_loss, options, coords)
+    if found[0] is not None:
+        return boxes, loss, found[0], False
+    for f, w in enumerate(found[1:], start=1):
         if w is not None:
-            grown = boxes.copy()
-            grown[-1] = lasts[f]
-            loss = np.asarray(box_loss, dtype=float).copy()
-            loss[-1] = last_loss[f]
-            return grown, loss, w, 2
-    return boxes, box_loss, None, 2
+            out, out_loss = boxes.copy(), loss.copy()
+            out[-1], out_loss[-1] = lasts[f], last_loss[f]
+            return out, out_loss, w, True
+    return boxes, loss, None, False
