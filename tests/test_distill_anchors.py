@@ -121,3 +121,11 @@ def test_cartpole_anchor_repairs_a_random_policy():
     W = np.random.default_rng(0).normal(size=(1, 4))
     res = approximate_card(card, model, lambda S: np.tanh(S @ W.T), max_iters=0, rollouts=50)
     assert res.verified, res.reason
+
+
+def test_last_resorts_are_checked_flowpipe_safe_first():
+    from velm.control.distill import _last_resort_order
+    FL = np.array([0.0, 5e-4, np.inf, 0.0, 0.22, 0.0])
+    # pure anchors 1, 3; constant actions 4, 5, 0: flowpipe-safe ones first, pure before constant in each part
+    assert _last_resort_order([1, 3], [4, 5, 0], FL) == [3, 5, 0, 1, 4]
+    assert _last_resort_order([], [2], FL) == [2]

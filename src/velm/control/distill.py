@@ -685,7 +685,7 @@ class _Problem:
         # the pure closed-loop anchors the ranked budget left out, then the constant ones: a last resort, checked
         # only while nothing verified (a network that moves the blends' ranking must not lose a verifiable anchor)
         pure = [i for i in order if labels[i][1] == 1.0 and labels[i][0] >= 0 and i not in to_check]
-        last = pure + last
+        last = _last_resort_order(pure, last, FL)
         # the sweeps in the original coordinates of all candidates to check: ONE batched sweep
         pre = self._sweep(K[to_check], b[to_check], ident, stop_at_violation=True) if to_check else None
         found: tuple | None = None     # (imitation loss, index, sets, coords) of the best verified candidate
@@ -839,6 +839,15 @@ def _take(sets: InductiveSets, k: int) -> InductiveSets:
     """Candidate k of a batched sweep as a sweep of one candidate."""
     return InductiveSets(sets.boxes[k:k + 1], sets.ok[k:k + 1], sets.loss[k:k + 1], sets.step_loss[k:k + 1], 0,
                          0.0)
+
+
+def _last_resort_order(pure: list[int], constant: list[int], flow_loss: np.ndarray) -> list[int]:
+    """The order in which the last resorts are checked (the first that verifies wins): the flowpipe-safe ones
+    first, then the rest, each part with the pure closed-loop anchors before the constant actions. A candidate
+    whose flowpipe already leaves the safe set rarely gets safe boxes (lalo: the one verifiable last resort, a
+    constant action, was the only flowpipe-safe one of 22; checking it first saves ~7 s)."""
+    both = [*pure, *constant]
+    return [i for i in both if flow_loss[i] == 0.0] + [i for i in both if flow_loss[i] != 0.0]
 
 
 def _interleave(first: list, second: list) -> list:
