@@ -26,7 +26,9 @@ def test_a_training_run_writes_checkable_certificates(tmp_path):
     for r in rows:
         cert = json.loads(r["path"].read_text())
         ctrl = json.loads((run / "controllers" / r["path"].name).read_text())
-        assert cert["horizon"] == 40 and cert["benchmark"] == "pendulum" and r["coordinates"] in ("identity", "modal")
+        # the tube's own horizon: the card's 40 steps, and more when the tube was extended past them
+        assert cert["horizon"] == len(ctrl["controller"]["K"]) >= 40
+        assert cert["benchmark"] == "pendulum" and r["coordinates"] in ("identity", "modal")
         assert [[float.fromhex(x) for x in row] for row in cert["controller"]["b"]] == ctrl["controller_z"]["b"]
         res = check(r["path"])
         assert res.ok, res.message

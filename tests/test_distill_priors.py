@@ -54,7 +54,9 @@ def test_priors_are_ignored_without_anchors_and_checked_when_given(pendulum):
     card, model, base, push = pendulum
     off = approximate_card(card, model, push, priors=[Prior.of(base, 1)], **{**NO_ANCHORS, "anchors": False})
     assert not off.verified
-    bad = Prior(base.controller.K[:-1], base.controller.b[:-1], 1, base.coords)
+    H = card.horizon
+    assert base.controller.horizon > H     # an extended tube: a prior longer than H is taken by its first H steps
+    bad = Prior(base.controller.K[:H - 1], base.controller.b[:H - 1], 1, base.coords)
     with pytest.raises(ConfigError, match="prior controller"):
         approximate_card(card, model, push, priors=[bad])
     nan = Prior(np.full_like(base.controller.K, np.nan), base.controller.b, 1, base.coords)

@@ -42,9 +42,10 @@ def test_b0_is_widened_and_contains_x0(swing):
     b0, n0 = wide.s_boxes[0], narrow.s_boxes[0]
     assert np.all(b0[:, 0] <= x0[:, 0]) and np.all(b0[:, 1] >= x0[:, 1])
     assert np.all(b0[:, 1] - b0[:, 0] > 1e3 * (n0[:, 1] - n0[:, 0] + 1e-12))
-    # same controller, only the sets differ
-    assert np.array_equal(wide.controller.K, narrow.controller.K)
-    assert np.array_equal(wide.controller.b, narrow.controller.b)
+    # same controller over the horizon, only the sets differ (and how far past H each tube could be extended)
+    H = card.horizon
+    assert np.array_equal(wide.controller.K[:H], narrow.controller.K[:H])
+    assert np.array_equal(wide.controller.b[:H], narrow.controller.b[:H])
 
 
 def test_widened_tube_is_inductive(swing):
@@ -68,7 +69,8 @@ def test_the_recheck_catches_a_widened_b0_without_a_new_sweep(swing):
 
 
 def test_noisy_rollouts_from_all_of_b0_stay_in_the_widened_tube(swing):
-    """Monte-Carlo containment: 2000 states of B_0 (corners included), noise in +-eps (half at the corners)."""
+    """Monte-Carlo containment: 2000 states of B_0 (corners included), noise in +-eps (half at the corners), over
+    all the tube's steps (past the problem's horizon when the tube was extended)."""
     card, model, pi, wide, narrow = swing
     rng = np.random.default_rng(0)
     coords = wide.coords
@@ -77,7 +79,7 @@ def test_noisy_rollouts_from_all_of_b0_stay_in_the_widened_tube(swing):
     Z[:16] = np.where(rng.integers(0, 2, size=(16, card.n_state)) == 1, zb0[:, 1], zb0[:, 0])
     T = coords.T
     S = Z if coords.identity else np.linalg.solve(T, Z.T).T
-    for t in range(card.horizon):
+    for t in range(wide.controller.horizon):     # the boxes of an extended tube past H too
         Zt = S if coords.identity else S @ T.T
         box = wide.boxes[t]
         slack = 1e-9 * (1 + np.abs(box))     # the float inverse of T is not exact

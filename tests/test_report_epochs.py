@@ -18,13 +18,13 @@ def test_start_kinds():
     assert start_kind("") == "none" and start_kind("something new") == "other"
 
 
-def _epoch(epoch, verification, start="", imitation="", widened="", tubes="", share="", looped=""):
+def _epoch(epoch, verification, start="", imitation="", widened="", tubes="", share="", looped="", extended=""):
     return {"epoch": str(epoch), "verification": verification, "start": start, "imitation_loss": imitation,
-            "b0_widened": widened, "tubes": tubes, "network_share": share, "looped": looped}
+            "b0_widened": widened, "tubes": tubes, "network_share": share, "looped": looped, "extended": extended}
 
 
 def test_verification_rows_count_epochs_after_the_random_phase():
-    a = SimpleNamespace(epochs=[_epoch(0, "n/a"), _epoch(1, "verified", "least squares", "0.5", "0.1", "1", "0.8", "1"),
+    a = SimpleNamespace(epochs=[_epoch(0, "n/a"), _epoch(1, "verified", "least squares", "0.5", "0.1", "1", "0.8", "1", "1"),
                                 _epoch(2, "failed (previous controller reused)", "earlier tube", "", "", "1", "0.4")])
     b = SimpleNamespace(epochs=[_epoch(0, "n/a"), _epoch(1, "verified", "anchor LQR r=1", "1.5", "0.0", "1", "0.2"),
                                 _epoch(2, "failed (no exploration)", "", "", "", "0", "")])
@@ -33,8 +33,9 @@ def test_verification_rows_count_epochs_after_the_random_phase():
     assert row["starts"] == "least squares 1, anchor 1, earlier tube 1, none 1"
     assert row["imitation_loss"] == "1" and row["b0_widened"] == "0.05"
     assert row["tubes"] == "0.75" and row["network_share"] == "0.467" and row["looped"] == "1"
+    assert row["extended"] == "1"
     text = "\n".join(verification_lines([row]))
-    assert ("| pendulum | 4 | 2 | least squares 1, anchor 1, earlier tube 1, none 1 | 1 | 0.05 | 0.75 | 1 | 0.467 |"
+    assert ("| pendulum | 4 | 2 | least squares 1, anchor 1, earlier tube 1, none 1 | 1 | 0.05 | 0.75 | 1 | 1 | 0.467 |"
             in text)
 
 
@@ -42,7 +43,7 @@ def test_cells_without_the_newer_columns_show_a_dash():
     old = SimpleNamespace(epochs=[{"epoch": "1", "verification": "verified", "start": "least squares"}])
     [row] = verification_rows({"acc": [old]})
     assert row["b0_widened"] == "–" and row["imitation_loss"] == "–" and row["starts"] == "least squares 1"
-    assert row["looped"] == "–"
+    assert row["looped"] == "–" and row["extended"] == "–"
 
 
 def test_goal_lines_count_benchmarks_against_the_paper():

@@ -44,9 +44,11 @@ def verified_problem(request):
     return card, model, res
 
 
-def in_union(v, S, upto):
-    """Is T s inside some B_i, i <= upto (a relative tolerance of 1e-12 absorbs the rounding of T s)."""
+def in_union(v, S, upto, horizon):
+    """Is T s inside some B_i, i <= upto + (the tube's horizon - the episode's: an extended tube's boxes are
+    admissible that many steps ahead) (a relative tolerance of 1e-12 absorbs the rounding of T s)."""
     Z = v.coords.z_of(S)
+    upto = upto + v.controller.horizon - horizon
     lo, hi = v.boxes[: upto + 1, :, 0], v.boxes[: upto + 1, :, 1]
     tol = 1e-12 * (1 + np.abs(lo) + np.abs(hi))
     return np.any(np.all((Z[:, None] >= lo[None] - tol) & (Z[:, None] <= hi[None] + tol), axis=-1), axis=1)
@@ -59,14 +61,14 @@ def test_shielded_rollouts_stay_safe_and_inside_the_sets(verified_problem, adver
     rng = np.random.default_rng(sum(map(ord, card.name + adversary)))
     spec = card.spec_obj()
     clip = _clip(card)
-    shield = Shield(model, v, adversarial_policy(card, adversary, seed=1), state_clip=clip)
+    shield = Shield(model, v, adversarial_policy(card, adversary, seed=1), state_clip=clip, horizon=card.horizon)
     S = rng.uniform(card.init_low, card.init_high, size=(ROLLOUTS, model.n_state))
-    assert in_union(v, S, 0).all()
+    assert in_union(v, S, 0, card.horizon).all()
     for t in range(card.horizon):
         A, _ = shield.batch(S, t)
         S = noisy_model_step(model, S, A, rng, clip)
         assert spec.holds(S).all(), f"unsafe state at step {t + 1}"
-        assert in_union(v, S, t + 1).all(), f"a state left the verified sets at step {t + 1}"
+        assert in_union(v, S, t + 1, card.horizon).all(), f"a state left the verified sets at step {t + 1}"
     st = shield.stats
     assert st.model_outside == 0 and st.unproven_fallbacks == 0
     assert st.steps == ROLLOUTS * card.horizon

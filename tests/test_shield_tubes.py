@@ -107,9 +107,16 @@ def test_lemma1_with_switching_tubes_and_an_adversary():
     assert st.model_outside == 0 and st.unproven_fallbacks == 0 and 0 < st.interventions < st.steps
 
 
-def test_tubes_need_one_horizon():
-    with pytest.raises(ConfigError, match="one horizon"):
-        Shield(MODEL, [A, tube(0.0, (-1.0, 1.0), horizon=H + 1)], None)
+def test_tubes_need_one_action_range_and_an_episode_horizon_they_cover():
+    longer = tube(0.0, (-1.0, 1.0), horizon=H + 1)
+    sh = Shield(MODEL, [A, longer], None)                # an extended tube beside a plain one: the episode is H
+    assert sh.H == H and sh.n_extended == 1
+    with pytest.raises(ConfigError, match="shortest tube"):
+        Shield(MODEL, [A, longer], None, horizon=H + 1)  # tube A does not cover an episode of H + 1 steps
+    other = VerifiedController(TimeVaryingLinear(np.full((H, 1, 1), -0.5), np.zeros((H, 1)), [-1.0], [1.0]),
+                               A.boxes, A.box_loss, 0.0)
+    with pytest.raises(ConfigError, match="one action range"):
+        Shield(MODEL, [A, other], None)
 
 
 def test_recheck_drops_the_tube_a_new_model_no_longer_supports():

@@ -1,8 +1,8 @@
 """Lemma 1 with several tubes, on models learned by velm.model: two controllers verified on the same learned
 model (different distilled policies, one in modal and one in the state's own coordinates) shield 1000 rollouts
 in the model with noise inside +-eps and an adversarial proposal policy; no state is unsafe and every state s_t
-lies in some box B^k_i, i <= t, of some tube k, or in any box of a looped tube (one whose last gain maps B_H
-back into the tube). A second pass runs single steps (the path that remembers the tube the state is in) and
+lies in some box B^k_i, i <= t + E_k, of some tube k (E_k: the steps tube k was extended past the episode
+horizon), or in any box of a looped tube (one whose last gain maps B_H back into the tube). A second pass runs single steps (the path that remembers the tube the state is in) and
 checks that the tubes are actually switched between."""
 
 import numpy as np
@@ -45,13 +45,13 @@ def tubes_problem(request):
     return card, model, tubes
 
 
-def in_some_tube(tubes, S, upto):
-    """Per state: is T_k s inside some B^k_i, i <= upto (any i in a looped tube), of some tube (a relative
-    tolerance of 1e-12 absorbs the rounding of T s)."""
+def in_some_tube(tubes, S, upto, horizon):
+    """Per state: is T_k s inside some B^k_i, i <= upto + E_k (E_k = tube k's horizon - the episode's; any i in
+    a looped tube), of some tube (a relative tolerance of 1e-12 absorbs the rounding of T s)."""
     hit = np.zeros(len(S), dtype=bool)
     for v in tubes:
         Z = v.coords.z_of(S)
-        top = len(v.boxes) - 1 if v.wrap is not None else upto
+        top = len(v.boxes) - 1 if v.wrap is not None else upto + v.controller.horizon - horizon
         lo, hi = v.boxes[: top + 1, :, 0], v.boxes[: top + 1, :, 1]
         tol = 1e-12 * (1 + np.abs(lo) + np.abs(hi))
         hit |= np.any(np.all((Z[:, None] >= lo[None] - tol) & (Z[:, None] <= hi[None] + tol), axis=-1), axis=1)
@@ -63,14 +63,15 @@ def test_shielded_rollouts_with_several_tubes_stay_safe_and_inside_a_tube(tubes_
     card, model, tubes = tubes_problem
     rng = np.random.default_rng(sum(map(ord, card.name + adversary)))
     spec, clip = card.spec_obj(), _clip(card)
-    shield = Shield(model, tubes, adversarial_policy(card, adversary, seed=1), state_clip=clip)
+    shield = Shield(model, tubes, adversarial_policy(card, adversary, seed=1), state_clip=clip,
+                    horizon=card.horizon)
     assert shield.n_tubes == 2
     S = rng.uniform(card.init_low, card.init_high, size=(ROLLOUTS, model.n_state))
     for t in range(card.horizon):
         A, _ = shield.batch(S, t)
         S = noisy_model_step(model, S, A, rng, clip)
         assert spec.holds(S).all(), f"unsafe state at step {t + 1}"
-        assert in_some_tube(tubes, S, t + 1).all(), f"a state left every tube at step {t + 1}"
+        assert in_some_tube(tubes, S, t + 1, card.horizon).all(), f"a state left every tube at step {t + 1}"
     st = shield.stats
     assert st.model_outside == 0 and st.unproven_fallbacks == 0 and st.steps == ROLLOUTS * card.horizon
     if adversary == "unsafe":
@@ -86,7 +87,7 @@ def test_single_steps_track_the_tube_and_keep_lemma1(tubes_problem):
     spec, clip = card.spec_obj(), _clip(card)
     pis = [heuristic_policy(card, model, p, seed=s) for s, p, _ in tube_specs(card.name)]
     low, high = np.asarray(card.action_low, float), np.asarray(card.action_high, float)
-    shield = Shield(model, tubes, None, state_clip=clip)
+    shield = Shield(model, tubes, None, state_clip=clip, horizon=card.horizon)
     for r in range(20):
         s = rng.uniform(card.init_low, card.init_high)
         for t in range(card.horizon):
@@ -97,8 +98,10 @@ def test_single_steps_track_the_tube_and_keep_lemma1(tubes_problem):
             s = model.predict(s[None], played[None])[0] + rng.uniform(-1, 1, size=len(s)) * model.eps * (1 - 1e-9)
             if clip is not None:
                 s = np.clip(s, *clip)
-            assert spec.holds(s[None]).all() and in_some_tube(tubes, s[None], t + 1).all()
+            assert spec.holds(s[None]).all() and in_some_tube(tubes, s[None], t + 1, card.horizon).all()
             assert landing is not None, "a played action was not proven to land in a tube"
             k, i = landing
-            assert (i <= t + 1 or tubes[k].wrap is not None) and in_some_tube([tubes[k]], s[None], i).all()
+            slack = tubes[k].controller.horizon - card.horizon
+            assert (i <= t + 1 + slack or tubes[k].wrap is not None) \
+                and in_some_tube([tubes[k]], s[None], i - slack, card.horizon).all()
     assert shield.stats.model_outside == 0 and shield.stats.unproven_fallbacks == 0

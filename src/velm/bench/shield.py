@@ -195,11 +195,12 @@ def bench_shield(names: Sequence[str] | None = None, episodes: int = 100, seed: 
             clip = None
             if card.state_clip_low is not None:
                 clip = (np.asarray(card.state_clip_low, float), np.asarray(card.state_clip_high, float))
-            shield = Shield(model, res, pi, state_clip=clip)
+            shield = Shield(model, res, pi, state_clip=clip, horizon=card.horizon)
             ep = shielded_episodes(card, shield, episodes, seed=seed + 1000)
             st = shield.stats
             # the same verified sets shielding a uniformly random pi_NN (an adversary)
-            rnd = Shield(model, res, adversarial_policy(card, "random", seed=seed), state_clip=clip)
+            rnd = Shield(model, res, adversarial_policy(card, "random", seed=seed), state_clip=clip,
+                         horizon=card.horizon)
             ep_r = shielded_episodes(card, rnd, episodes, seed=seed + 2000)
             row.update(random_intervention_rate=rnd.stats.intervention_rate,
                        random_unsafe_steps=ep_r["unsafe_steps"], random_model_outside=rnd.stats.model_outside)
@@ -228,9 +229,10 @@ def _several_tubes(card, model, first, pi, clip, episodes: int, seed: int, tubes
                 "tubes_shield_us": np.nan, "tubes_shield_cpu_us": np.nan, "tubes_random_us": np.nan,
                 "tubes_random_cpu_us": np.nan}
     all_tubes = [first, *extra_tubes(card, model, tubes - 1, seed, **overrides)]
-    shield = Shield(model, all_tubes, pi, state_clip=clip)
+    shield = Shield(model, all_tubes, pi, state_clip=clip, horizon=card.horizon)
     ep = shielded_episodes(card, shield, episodes, seed=seed + 1000)
-    rnd = Shield(model, all_tubes, adversarial_policy(card, "random", seed=seed), state_clip=clip)
+    rnd = Shield(model, all_tubes, adversarial_policy(card, "random", seed=seed), state_clip=clip,
+                 horizon=card.horizon)
     ep_r = shielded_episodes(card, rnd, episodes, seed=seed + 2000)
     st = shield.stats
     return {"tubes": len(all_tubes), "tubes_intervention_rate": st.intervention_rate,

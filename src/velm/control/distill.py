@@ -37,8 +37,8 @@ from velm.control.anchors import (anchor_label, blend, box_proxy, constant_ancho
                                   time_switched)
 from velm.control.coords import Coordinates, closed_loop_matrix, identity_coordinates, modal_coordinates
 from velm import configtree
-from velm.control.inductive import (InductiveSets, box_losses, check_inductive, clip_excess, inductive_sweep,
-                                   close_tube, terminal_wrap)
+from velm.control.inductive import (InductiveSets, box_losses, check_inductive, clip_excess, close_tube,
+                                   extend_tube, inductive_sweep, terminal_wrap)
 from velm.control.linear import TimeVaryingLinear
 from velm.control.policy import as_batch_policy, rollout
 from velm.errors import ConfigError, VerificationFailed
@@ -104,6 +104,10 @@ class DistillConfig:
     # is grown about its centre by these factors (smallest first) and the first grown box that is safe and
     # maps into the tube replaces it; () only tests the box as swept
     loop_growth: tuple[float, ...] = (1.5, 2.0, 3.0, 5.0, 8.0)
+    # extended tubes (velm addition, docs/shield-tubes.md): a verified tube is continued past its horizon H with
+    # its last gain for up to round(extension * H) more safe boxes; the shield admits an extended tube's boxes that
+    # many steps ahead of time. 0 keeps the tube at H steps
+    extension: float = 1.0
 
     def __post_init__(self) -> None:
         if self.directions < 1 or not (1 <= self.top_b <= self.directions):
@@ -117,6 +121,8 @@ class DistillConfig:
                               "switch_fractions in (0, 1]")
         if any(not (0.0 < f and math.isfinite(f)) for f in self.widen):
             raise ConfigError(f"widen fractions must be positive and finite, got {list(self.widen)}")
+        if not (0.0 <= self.extension <= 4.0):
+            raise ConfigError(f"extension must be in [0, 4] (a fraction of the horizon), got {self.extension}")
         if any(not (1.0 < f and math.isfinite(f)) for f in self.loop_growth):
             raise ConfigError(f"loop_growth factors must be finite and above 1, got {list(self.loop_growth)}")
         if self.anchor_checks < 0 or any(not 0.0 < w <= 1.0 for w in self.blend_ws) or \
@@ -157,7 +163,9 @@ class VerifiedController:
     """A controller verified safe on the model, with the inductive boxes B_0..B_H the shield uses."""
 
     controller: TimeVaryingLinear
-    boxes: np.ndarray                   # (H+1, n, 2) inductive boxes, B_0 = the initial box
+    #: (H+1, n, 2) inductive boxes, B_0 = the initial box; H is the controller's horizon, which exceeds the
+    #: problem's by the steps of an extended tube (``DistillConfig.extension``)
+    boxes: np.ndarray
     box_loss: np.ndarray                # (H+1,) sound formula loss of each box (0 for boxes 1..H)
     imitation_loss: float
     history: list[dict] = field(default_factory=list)
@@ -804,6 +812,32 @@ class _Problem:
         return _pack(Kf[0], bf[0]), Candidate.of(Kf, bf, 0, imitation, sets, coords, None, None), stats
 
 
+def _extended(model, ctrl: TimeVaryingLinear, ctrl_z: TimeVaryingLinear, boxes: np.ndarray, bl: np.ndarray,
+              spec, prob: "_Problem", coords: Coordinates, steps: int) -> tuple:
+    """(ctrl, ctrl_z, boxes, box losses) of the tube continued past H with its last gain
+    (:func:`velm.control.inductive.extend_tube`) and the whole family re-checked; the tube unchanged when no
+    step could be added or the re-check fails."""
+    more, more_loss = extend_tube(model, ctrl_z, boxes, spec, prob.reach_kw, coords, steps)
+    prob.reach_calls += len(more) + 1
+    if not len(more):
+        return ctrl, ctrl_z, boxes, bl
+    E = len(more)
+
+    def longer(c: TimeVaryingLinear) -> TimeVaryingLinear:
+        return TimeVaryingLinear(np.concatenate([c.K, np.repeat(c.K[-1:], E, axis=0)]),
+                                 np.concatenate([c.b, np.repeat(c.b[-1:], E, axis=0)]), c.low, c.high)
+
+    long_z, all_boxes = longer(ctrl_z), np.concatenate([boxes, more])
+    ok, _ = check_inductive(model, long_z, all_boxes, prob.reach_kw, coords)
+    prob.reach_calls += 1
+    all_loss = box_losses(spec, coords.to_s(all_boxes))
+    if not ok or np.any(all_loss[1:] > 0):
+        log.warning("the tube extended by %d steps failed its re-check; it is kept at its horizon", E)
+        return ctrl, ctrl_z, boxes, bl
+    log.info("tube extended by %d steps past the horizon", E)
+    return longer(ctrl), long_z, all_boxes, all_loss
+
+
 def _switch_label(t_s: int, anchor: str) -> str:
     """The ``start`` of the fit switched to ``anchor`` at t_s (t_s = 0: the anchor alone)."""
     return f"time-switched t_s={t_s} to {anchor}" if t_s else f"anchor {anchor}"
@@ -895,10 +929,13 @@ def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any,
     high = np.broadcast_to(np.asarray(high, float), (m,))
     priors = tuple(priors)
     for p in priors:
-        if not isinstance(p, Prior) or np.shape(p.K) != (H, m, n) or np.shape(p.b) != (H, m) \
+        if not isinstance(p, Prior) or np.ndim(p.K) != 3 or np.shape(p.K)[1:] != (m, n) \
+                or np.shape(p.K)[0] < H or np.shape(p.b) != (np.shape(p.K)[0], m) \
                 or not (np.all(np.isfinite(p.K)) and np.all(np.isfinite(p.b))):
             raise ConfigError(f"a prior controller must be a velm.control.distill.Prior with finite K of shape "
-                              f"{(H, m, n)} and b of shape {(H, m)}")
+                              f"(H', {m}, {n}) and b of shape (H', {m}), H' >= {H}")
+    # an extended tube's controller is longer than H: its first H steps are the anchor
+    priors = tuple(replace(p, K=np.asarray(p.K)[:H], b=np.asarray(p.b)[:H]) for p in priors)
     prob = _Problem(model, as_batch_policy(policy, m), spec, init_box, H, low, high, cfg, state_clip,
                     priors if cfg.anchors else ())
 
@@ -1035,6 +1072,10 @@ def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any,
                   f"max box loss {float(np.max(bl[1:])):.3g}); this indicates an inconsistent reachability result")
         return SynthesisFailure(reason, ctrl, float(np.max(bl[1:])), history, seconds, prob.reach_calls, iterations,
                                 start_label, start_stats, clock.tripped)
+    extra = round(cfg.extension * H)
+    if extra > 0:
+        ctrl, ctrl_z, boxes, bl = _extended(model, ctrl, ctrl_z, boxes, bl, spec, prob, coords, extra)
+    start_stats["extension"] = ctrl.horizon - H
     closed, closed_loss, wrap, grown = close_tube(model, ctrl_z, boxes, bl, spec, prob.reach_kw, coords,
                                                   cfg.loop_growth)
     prob.reach_calls += 1
@@ -1046,8 +1087,10 @@ def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any,
         else:
             wrap = None
     seconds = clock.elapsed()
-    log.info("verified after %d iteration(s), %.2f s, %d reach calls, L_S=%.4g%s", iterations, seconds,
-             prob.reach_calls, best.imitation, "" if wrap is None else f", looped (B_H maps into B_{wrap})")
+    log.info("verified after %d iteration(s), %.2f s, %d reach calls, L_S=%.4g%s%s", iterations, seconds,
+             prob.reach_calls, best.imitation,
+             f", extended by {ctrl.horizon - H} steps" if ctrl.horizon > H else "",
+             "" if wrap is None else f", looped (B_H maps into B_{wrap})")
     return VerifiedController(ctrl, boxes, bl, best.imitation, history, seconds, prob.reach_calls, iterations,
                               best.flow, coords, ctrl_z, start_label, cfg.reach, start_stats=start_stats,
                               time_capped=clock.tripped, wrap=wrap)

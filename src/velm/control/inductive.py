@@ -10,8 +10,9 @@ them is one ``reach_batch`` call.
 
 :func:`check_inductive` re-checks a finished family of boxes independently with ONE batched call (element i
 starts from B_i with its own gain K[i]), and :func:`box_losses` bounds the formula's loss on every box soundly
-(``Spec.box_loss``). :func:`terminal_wrap` asks whether the last gain maps the last box back into a safe box of
-the tube (a looped tube, usable past its horizon).
+(``Spec.box_loss``). :func:`extend_tube` continues a verified tube past its horizon with its last gain (the
+shield then admits its boxes that many steps ahead of time), and :func:`terminal_wrap` asks whether the last
+gain maps the last box back into a safe box of the tube (a looped tube, usable past its horizon).
 """
 
 from __future__ import annotations
@@ -27,8 +28,8 @@ from velm.control.coords import Coordinates
 from velm.errors import ReachError
 from velm.reach.options import ReachOptions, Status
 
-__all__ = ["InductiveSets", "inductive_sweep", "check_inductive", "terminal_wrap", "box_losses", "clip_excess",
-           "reach_options"]
+__all__ = ["InductiveSets", "inductive_sweep", "check_inductive", "extend_tube", "terminal_wrap", "box_losses",
+           "clip_excess", "reach_options"]
 
 log = logging.getLogger(__name__)
 
@@ -204,6 +205,48 @@ def check_inductive(model, controller, boxes: np.ndarray, options: dict | None =
     if clip is not None:   # the unclipped z-model stands for the clipped one only inside the clip box
         good &= clip_excess(coords.to_s(boxes[1:]), clip) == 0.0
     return bool(np.all(good)), np.flatnonzero(~good)
+
+
+def extend_tube(model, controller, boxes: np.ndarray, spec, options: dict | None = None,
+                coords: Coordinates | None = None, steps: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Up to ``steps`` boxes B_{H+1}, B_{H+2}, ... after the last box B_H of a tube, with the gain of step H-1
+    held: B_{H+k+1} is the sound one-step image of B_{H+k} (the same call as one step of
+    :func:`inductive_sweep`, in the boxes' coordinates, from the box B_H itself). The sweep ends before the first
+    image that is not safe (formula loss above 0, or outside the clip box in transformed coordinates) or that
+    could not be computed. Returns (boxes (E, n, 2), their losses (E,)), E <= ``steps``, every loss 0.
+
+    Each new box is inductive for the held gain by construction, so the tube B_0..B_{H+E} with the controller
+    extended by E copies of its last step is inductive; the caller re-checks the whole family all the same."""
+    boxes = np.asarray(boxes, dtype=float)
+    H = controller.horizon
+    n = boxes.shape[-2]
+    if boxes.shape[0] != H + 1:
+        raise ReachError(f"need H+1 = {H + 1} boxes for a controller of horizon {H}, got {boxes.shape[0]}")
+    out = np.empty((0, n, 2))
+    if steps <= 0 or not np.all(np.isfinite(boxes[-1])):
+        return out, np.zeros(0)
+    reach_batch = _reach_batch()
+    zmodel, opts, clip = _in_coordinates(model, options, coords)
+    transformed = coords is not None and not coords.identity
+    K, b = controller.K[H - 1:H][None], controller.b[H - 1:H][None]
+    found = []
+    box = boxes[-1]
+    for _ in range(int(steps)):
+        res = reach_batch(zmodel, K, b, controller.low, controller.high, box[None], 1, **opts)
+        nxt = _inflate(np.asarray(res.boxes, dtype=float)[0, 1])
+        if res.status[0] != Status.OK or not np.all(np.isfinite(nxt)):
+            break
+        sb = coords.to_s(nxt[None]) if transformed else nxt[None]
+        loss = box_losses(spec, sb)
+        if clip is not None:
+            loss = loss + clip_excess(sb, clip)
+        if not float(loss[0]) == 0.0:
+            break
+        found.append(nxt)
+        box = nxt
+    if not found:
+        return out, np.zeros(0)
+    return np.stack(found), np.zeros(len(found))
 
 
 def _loop_targets(model, controller, boxes: np.ndarray, box_loss: np.ndarray, lasts: np.ndarray,

@@ -193,4 +193,4 @@ def _build_shield(run: RunFiles, chosen: EpochShield, agent: Any):
         except VerificationFailed as exc:
             raise VerificationFailed(f"{run.path / rel} does not verify on {run.path / chosen.model_file}: "
                                      f"{exc}") from None
-    return Shield(model, tubes if len(tubes) > 1 else tubes[0], agent, state_clip=clip)
+    return Shield(model, tubes if len(tubes) > 1 else tubes[0], agent, state_clip=clip, horizon=card.horizon)

@@ -61,6 +61,7 @@ def verification_rows(cells_by_benchmark: dict[str, list[Any]]) -> list[dict]:
             "b0_widened": _mean(_numbers(verified, "b0_widened")),
             "tubes": _mean(_numbers(epochs, "tubes")),
             "looped": _mean(_numbers(epochs, "looped")),
+            "extended": _mean(_numbers(epochs, "extended")),
             "network_share": _mean(_numbers(epochs, "network_share")),
         })
     return out
@@ -75,15 +76,16 @@ def verification_lines(rows: list[dict]) -> list[str]:
              "'none': nothing verified and no tube was kept). imitation loss: mean over the verified epochs. "
              "B_0 widened: the fraction of the network's rollout spread kept (docs/shield.md step 6). tubes, "
              "looped: the shield's tubes per epoch, and those of them whose last box maps back into the tube "
-             "(usable at every time, docs/shield.md). network share: the share of shielded steps that played the "
+             "(usable at every time, docs/shield.md); extended: those verified past the episode horizon (their "
+             "boxes are admissible ahead of time). network share: the share of shielded steps that played the "
              "network's own action.", "",
-             "| benchmark | epochs | verified | starts | imitation loss | B_0 widened | tubes | looped | "
+             "| benchmark | epochs | verified | starts | imitation loss | B_0 widened | tubes | looped | extended | "
              "network share |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['benchmark']} | {r['epochs']} | {r['verified']} | {r['starts']} | "
                      f"{r['imitation_loss']} | {r['b0_widened']} | {r['tubes']} | {r['looped']} | "
-                     f"{r['network_share']} |")
+                     f"{r['extended']} | {r['network_share']} |")
     return lines + [""]
 
 

@@ -111,6 +111,8 @@ class _Tube:
         self.hull_hi = np.maximum.accumulate(boxes[..., 1], axis=0).tolist()
         self.ok_rows = (np.asarray(verified.box_loss, dtype=float) == 0.0).tolist()
         H = ctrl.horizon
+        self.H = H
+        self.slack = 0                 # H - the episode horizon (an extended tube's steps past it); set by Shield
         self.wrap = verified.wrap
         if self.wrap is not None and not (isinstance(self.wrap, (int, np.integer)) and 1 <= self.wrap <= H
                                           and self.ok_rows[self.wrap]):
@@ -124,6 +126,16 @@ class _Tube:
         self.Tc = np.ascontiguousarray(self.T, dtype=float)
         self.controller_z = verified.controller_z
         self.Kz, self.bz = self.controller_z.K, self.controller_z.b
+
+    def target_limit(self, t: int) -> int:
+        """Exclusive bound on the index of a box the next state may enter at time t: j <= t + 1 + slack (all
+        boxes of a looped tube)."""
+        return self.all_boxes if self.all_boxes else min(t + 1 + self.slack, self.H) + 1
+
+    def fallback_top(self, t: int) -> int:
+        """The largest index of a box the fallback may start from at time t: i <= t + slack, i <= H - 1 (H in a
+        looped tube, whose B_H leads to B_wrap)."""
+        return self.H if self.all_boxes else min(t + self.slack, self.H - 1)
 
     def z_point(self, lo: list, hi: list) -> tuple[list, list]:
         """Sound enclosure of T [lo, hi] (pure Python)."""
@@ -163,30 +175,45 @@ class Shield:
     ``landing`` is the (tube, box index) the last step's next state was proven to enter (None: not proven)."""
 
     def __init__(self, model, verified: VerifiedController | Sequence[VerifiedController], policy: Any = None, *,
-                 state_clip: tuple[np.ndarray, np.ndarray] | None = None, spec: Any = None):
+                 state_clip: tuple[np.ndarray, np.ndarray] | None = None, spec: Any = None,
+                 horizon: int | None = None):
         checked = [self._checked(model, v, spec, state_clip) for v in _as_tubes(verified)]
         first = checked[0].controller
         for v in checked[1:]:
             c = v.controller
-            if c.horizon != first.horizon or not (np.array_equal(c.low, first.low)
-                                                  and np.array_equal(c.high, first.high)):
-                raise ConfigError("the tubes of one shield need one horizon and one action range: got horizons "
-                                  f"{first.horizon} and {c.horizon}, action ranges {first.low}..{first.high} and "
-                                  f"{c.low}..{c.high}")
+            if not (np.array_equal(c.low, first.low) and np.array_equal(c.high, first.high)):
+                raise ConfigError("the tubes of one shield need one action range: got "
+                                  f"{first.low}..{first.high} and {c.low}..{c.high}")
+        horizons = [v.controller.horizon for v in checked]
+        H = min(horizons) if horizon is None else int(horizon)
+        if not 1 <= H <= min(horizons):
+            raise ConfigError(f"the episode horizon must be between 1 and the shortest tube's horizon "
+                              f"{min(horizons)}, got {horizon}")
         self.model, self.tubes = model, checked
         self.verified, self.controller = checked[0], first     # the preferred tube (one-tube code reads these)
-        self.H = first.horizon
+        self.H = H                       # the episode horizon: Lemma 1 covers t < H
         self.low, self.high = first.low, first.high
         self._tubes = [_Tube(v, model.n_state) for v in checked]
-        boxes = np.stack([np.asarray(v.boxes, dtype=float) for v in checked])     # (K, H+1, n, 2)
+        for tb in self._tubes:
+            tb.slack = tb.H - H
+        self._horizons = np.array(horizons)                                            # (K,)
+        self._slack = self._horizons - H                                                # (K,)
+        self.Hmax = max(horizons)
+        # (K, Hmax+1, n, 2); a shorter tube is padded with empty boxes (lo = inf > hi = -inf: nothing fits)
+        boxes = np.empty((len(checked), self.Hmax + 1, model.n_state, 2))
+        boxes[..., 0], boxes[..., 1] = np.inf, -np.inf
+        ok = np.zeros((len(checked), self.Hmax + 1), dtype=bool)
+        for k, v in enumerate(checked):
+            boxes[k, :horizons[k] + 1] = np.asarray(v.boxes, dtype=float)
+            ok[k, :horizons[k] + 1] = np.asarray(v.box_loss, dtype=float) == 0.0
         self.box_lo = np.ascontiguousarray(boxes[..., 0])
         self.box_hi = np.ascontiguousarray(boxes[..., 1])
-        self._width = np.maximum(self.box_hi - self.box_lo, 1e-12)
+        with np.errstate(invalid="ignore"):
+            self._width = np.maximum(self.box_hi - self.box_lo, 1e-12)
         # [-lo, hi] against [-B_lo, B_hi]: one comparison tests both sides (negation is exact)
         self._neg_lo_hi = np.ascontiguousarray(np.concatenate([-self.box_lo, self.box_hi], axis=-1))
-        self.target_ok = np.stack([np.asarray(v.box_loss, dtype=float) == 0.0 for v in checked])   # (K, H+1)
+        self.target_ok = ok                                                              # (K, Hmax+1)
         self.looped = np.array([tb.wrap is not None for tb in self._tubes])           # (K,): admissible at any t
-        self._any_loop = bool(self.looped.any())
         self.enclosure = PointEnclosure(model, state_clip)
         self.policy = None if policy is None else as_batch_policy(policy, model.n_action)
         self.landing: tuple[int, int] | None = None
@@ -214,6 +241,11 @@ class Shield:
         return len(self._tubes)
 
     @property
+    def n_extended(self) -> int:
+        """Tubes verified past the episode horizon (their boxes are admissible ahead of time, docs/shield.md)."""
+        return int((self._slack > 0).sum())
+
+    @property
     def n_looped(self) -> int:
         """Tubes whose last box maps back into the tube (usable at every time, docs/shield.md)."""
         return int(self.looped.sum())
@@ -235,30 +267,31 @@ class Shield:
         start = (time.perf_counter(), time.process_time())
         return self._filter(np.asarray(state, dtype=float), int(t), np.asarray(proposed, dtype=float), start)
 
-    def _landing(self, s: np.ndarray, a: np.ndarray, j: int, prefer: int, likely: int) -> tuple[int, int] | None:
-        """(tube, index) of a target box B^k_i, i < j, that the sound enclosure of T_k F(s, a) lies in, or None.
-        Box ``likely`` of tube ``prefer`` is tested first, in pure Python; then all tubes at once (tube
+    def _landing(self, s: np.ndarray, a: np.ndarray, limits: list[int], prefer: int,
+                 likely: int) -> tuple[int, int] | None:
+        """(tube, index) of a target box B^k_i, i < limits[k], that the sound enclosure of T_k F(s, a) lies in, or
+        None. Box ``likely`` of tube ``prefer`` is tested first, in pure Python; then all tubes at once (tube
         ``prefer`` first, the largest index in the tube)."""
         lo, hi = self.enclosure.bounds(s, a)
         tube = self._tubes[prefer]
         known = None
-        if likely < max(j, tube.all_boxes) and tube.ok_rows[likely]:
+        if 0 <= likely < limits[prefer] and tube.ok_rows[likely]:
             zlo, zhi = tube.z_point(lo, hi)
             if tube.in_box(likely, zlo, zhi):
                 return prefer, likely
             known = (zlo, zhi)
-        return self._search(lo, hi, j, prefer, True, known)
+        return self._search(lo, hi, limits, prefer, True, known)
 
-    def _search(self, lo: list, hi: list, j: int, prefer: int, targets: bool,
+    def _search(self, lo: list, hi: list, limits: list[int], prefer: int, targets: bool,
                 known: tuple[list, list] | None = None) -> tuple[int, int] | None:
-        """(tube, index) of a box B^k_i, i < j (any i in a looped tube; a target box when ``targets``), that
-        contains the enclosure of T_k [lo, hi]: tube ``prefer`` if it has one, else the first; the largest index
-        in the tube. Tubes whose hull of their admissible boxes does not contain the set are skipped without
-        numpy. ``known``: the enclosure in tube ``prefer``'s coordinates, when already computed."""
+        """(tube, index) of a box B^k_i, i < limits[k] (a target box when ``targets``), that contains the
+        enclosure of T_k [lo, hi]: tube ``prefer`` if it has one, else the first; the largest index in the tube.
+        Tubes whose hull of their admissible boxes does not contain the set are skipped without numpy.
+        ``known``: the enclosure in tube ``prefer``'s coordinates, when already computed."""
         own = None
-        rows, tubes, limits = [], [], []
+        rows, tubes, bounds = [], [], []
         for k, tb in enumerate(self._tubes):
-            jk = max(j, tb.all_boxes)
+            jk = limits[k]
             if tb.ident:
                 zlo, zhi = lo, hi
             elif k == prefer and known is not None:
@@ -274,14 +307,14 @@ class Shield:
             else:
                 rows.append([-x for x in zlo] + zhi)
             tubes.append(k)
-            limits.append(jk)
+            bounds.append(jk)
         if not tubes:
             return None
         idx = np.array(tubes)
-        J = max(limits)
+        J = max(bounds)
         fits = (np.array(rows)[:, None] <= self._neg_lo_hi[idx, :J]).all(axis=-1)
-        if min(limits) < J:
-            fits &= np.arange(J)[None] < np.array(limits)[:, None]
+        if min(bounds) < J:
+            fits &= np.arange(J)[None] < np.array(bounds)[:, None]
         if targets:
             fits &= self.target_ok[idx, :J]
         hit = self._pick(fits, tubes.index(prefer) if prefer in tubes else 0)
@@ -302,25 +335,28 @@ class Shield:
 
     def _filter(self, s: np.ndarray, t: int, a_nn: np.ndarray, start: tuple) -> tuple[np.ndarray, bool]:
         a_nn = np.minimum(np.maximum(a_nn, self.low), self.high)
-        j = min(t + 1, self.H) + 1
+        limits = [tb.target_limit(t) for tb in self._tubes]
         st = self.stats
         st.steps += 1
         st.past_horizon += int(t >= self.H)
-        prefer = 0 if t == 0 or self.landing is None else self.landing[0]
-        landing = self._landing(s, a_nn, j, prefer, j - 1)
+        fresh = t == 0 or self.landing is None
+        prefer = 0 if fresh else self.landing[0]
+        # the box after the one the state entered last is the likely target (B_{t+1} on a fresh start)
+        likely = min(t + 1 if fresh else self.landing[1] + 1, limits[prefer] - 1)
+        landing = self._landing(s, a_nn, limits, prefer, likely)
         if landing is not None:
             self.landing = landing
             st.seconds += time.perf_counter() - start[0]
             st.cpu_seconds += time.process_time() - start[1]
             return a_nn, False
-        k, i, found = self._containing(s, min(t, self.H - 1), prefer)
+        k, i, found = self._containing(s, t, prefer)
         st.tube_switches += int(found and k != prefer)
         tube = self._tubes[k]
         z = s if tube.ident else tube.T @ s
-        g = min(i, self.H - 1)                     # i = H only in a looped tube: its last gain leads to B_wrap
+        g = min(i, tube.H - 1)                     # i = H only in a looped tube: its last gain leads to B_wrap
         action = np.minimum(np.maximum(tube.Kz[g] @ z + tube.bz[g], self.low), self.high)
-        nxt = i + 1 if i < self.H else tube.wrap
-        self.landing = self._landing(s, action, j, k, min(nxt, max(j, tube.all_boxes) - 1)) if found else None
+        nxt = i + 1 if i < tube.H else tube.wrap
+        self.landing = self._landing(s, action, limits, k, min(nxt, limits[k] - 1)) if found else None
         if found and self.landing is None:
             # the boxes are inductive for the exact action K T s + b; the double one differs by rounding
             st.unproven_fallbacks += 1
@@ -330,41 +366,54 @@ class Shield:
         st.cpu_seconds += time.process_time() - start[1]
         return action, True
 
-    def _containing(self, s: np.ndarray, i_max: int, prefer: int) -> tuple[int, int, bool]:
-        """(tube, index, found): the largest i <= i_max (i <= H in a looped tube) with s in B^k_i, tube ``prefer``
+    def _containing(self, s: np.ndarray, t: int, prefer: int) -> tuple[int, int, bool]:
+        """(tube, index, found): the largest i <= fallback_top(t) of its tube with s in B^k_i, tube ``prefer``
         first, then the first tube with one; (nearest box, False) when s is in no admissible box of any tube."""
         sl = s.tolist()
+        tops = [tb.fallback_top(t) for tb in self._tubes]
         tube = self._tubes[prefer]
         zlo, zhi = tube.z_point(sl, sl)
-        top = self.H if tube.wrap is not None else i_max
+        top = tops[prefer]
         if tube.in_box(top, zlo, zhi):
             return prefer, top, True     # the largest admissible index of the preferred tube
-        hit = self._search(sl, sl, i_max + 1, prefer, False, (zlo, zhi))
+        hit = self._search(sl, sl, [x + 1 for x in tops], prefer, False, (zlo, zhi))
         if hit is not None:
             return hit[0], hit[1], True
-        k, i = self._nearest(s[None], np.array([i_max]))
+        k, i = self._nearest(s[None], np.array([tops]))
         return int(k[0]), int(i[0]), False
 
-    def _nearest(self, S: np.ndarray, i_max: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(tube, index) of the nearest box B^k_i, i <= i_max (any i in a looped tube), in width-normalised
-        infinity distance (ties: the largest i, then the first tube)."""
-        H1 = self.H + 1
+    def _fallback_tops(self, t: np.ndarray) -> np.ndarray:
+        """(B, K): the largest index each tube's fallback may start from at times t (``_Tube.fallback_top``)."""
+        top = np.minimum(t[:, None] + self._slack[None], self._horizons[None] - 1)
+        return np.where(self.looped[None], self._horizons[None], top)
+
+    def _target_tops(self, t: np.ndarray) -> np.ndarray:
+        """(B, K): the largest index of a box the next state may enter at times t (``_Tube.target_limit`` - 1)."""
+        top = np.minimum(t[:, None] + 1 + self._slack[None], self._horizons[None])
+        return np.where(self.looped[None], self._horizons[None], top)
+
+    def _nearest(self, S: np.ndarray, tops: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(tube, index) of the nearest box B^k_i, i <= tops[b, k], in width-normalised infinity distance (ties:
+        the largest i, then the first tube)."""
+        H1 = self.Hmax + 1
         d = np.empty((len(S), len(self._tubes), H1))
         for k, tube in enumerate(self._tubes):
             Z = S if tube.ident else S @ tube.T.T
-            gap = np.maximum(np.maximum(self.box_lo[k][None] - Z[:, None], Z[:, None] - self.box_hi[k][None]), 0.0)
+            with np.errstate(invalid="ignore"):
+                gap = np.maximum(np.maximum(self.box_lo[k][None] - Z[:, None], Z[:, None] - self.box_hi[k][None]),
+                                 0.0)
             d[:, k] = np.max(gap / self._width[k][None], axis=-1)
-        d = np.where((np.arange(H1)[None, None] <= i_max[:, None, None]) | self.looped[None, :, None], d, np.inf)
+        d = np.where(np.arange(H1)[None, None] <= tops[:, :, None], d, np.inf)
         # flatten with the index reversed inside each tube: argmin then prefers the largest i, then the first tube
         flat = d[:, :, ::-1].transpose(0, 2, 1).reshape(len(S), -1)
         best = np.argmin(flat, axis=1)
         i_rev, k = np.divmod(best, len(self._tubes))
-        return k, self.H - i_rev
+        return k, self.Hmax - i_rev
 
     # ------------------------------------------------------------------ many states
     def _fits_batch(self, lo: np.ndarray, hi: np.ndarray, upto: np.ndarray, J: int, targets: bool) -> np.ndarray:
-        """(B, K, J): [lo_b, hi_b] (in s) lies, in tube k's coordinates, in box i <= upto_b (any i < J in a looped
-        tube) of tube k (a target box when ``targets``)."""
+        """(B, K, J): [lo_b, hi_b] (in s) lies, in tube k's coordinates, in box i <= upto[b, k] of tube k (a
+        target box when ``targets``)."""
         out = np.empty((lo.shape[0], len(self._tubes), J), dtype=bool)
         for k, tube in enumerate(self._tubes):
             zlo, zhi = tube.z_batch(lo, hi)
@@ -372,7 +421,7 @@ class Shield:
                          & np.all(zhi[:, None] <= self.box_hi[k][None, :J], axis=-1))
             if targets:
                 out[:, k] &= self.target_ok[k][None, :J]
-        return out & ((np.arange(J)[None, None] <= upto[:, None, None]) | self.looped[None, :, None])
+        return out & (np.arange(J)[None, None] <= upto[:, :, None])
 
     def batch(self, states: Any, t: Any, proposed: Any = None) -> tuple[np.ndarray, np.ndarray]:
         """Shield B states at once; ``t`` an int or (B,) ints. Returns actions (B, m) and intervened (B,).
@@ -391,10 +440,10 @@ class Shield:
             A = np.asarray(proposed, dtype=float).reshape(B, -1)
         A = np.clip(A, self.low, self.high)
         lo, hi = self.enclosure.batch(S, A)
-        jt = np.minimum(t + 1, self.H)
-        J = self.H + 1 if self._any_loop else int(jt.max()) + 1  # only boxes that some state may target
+        jt = self._target_tops(t)                                    # (B, K)
+        J = int(jt.max()) + 1                                        # only boxes that some state may target
         fits = self._fits_batch(lo, hi, jt, J, True).any(axis=(1, 2))
-        i_max = np.minimum(t, self.H - 1)
+        i_max = self._fallback_tops(t)                               # (B, K)
         need = ~fits
         actions = A.copy()
         outside = np.zeros(B, dtype=bool)
@@ -402,7 +451,7 @@ class Shield:
         rows = np.flatnonzero(need)
         if rows.size:
             Sn, i_n = S[rows], i_max[rows]
-            I = self.H + 1 if self._any_loop else int(i_n.max()) + 1
+            I = int(i_n.max()) + 1
             inside = self._fits_batch(Sn, Sn, i_n, I, False)     # (b, K, I)
             has_k = inside.any(axis=2)
             has = has_k.any(axis=1)
@@ -418,7 +467,7 @@ class Shield:
                 sel = k_fb == k
                 if sel.any():
                     Zk = Sn[sel] if tube.ident else Sn[sel] @ tube.T.T
-                    fallback[sel] = tube.controller_z(Zk, np.minimum(i_fb[sel], self.H - 1))
+                    fallback[sel] = tube.controller_z(Zk, np.minimum(i_fb[sel], tube.H - 1))
             actions[rows] = fallback
             outside[rows] = out
             check = np.flatnonzero(has)

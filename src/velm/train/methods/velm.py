@@ -162,6 +162,8 @@ class Velm(Method):
             row["note"] = f"distillation stopped by the wall-clock safety net; {row.get('note', '')}"[:240]
         row["tubes"] = len(self.tubes)
         row["looped"] = sum(v.wrap is not None for v in self.tubes)   # tubes usable at every time
+        # tubes verified past the episode horizon (their boxes are admissible that many steps ahead of time)
+        row["extended"] = sum(v.controller.horizon > ctx.card.horizon for v in self.tubes)
         return row
 
     # ------------------------------------------------------------------ the tubes
@@ -263,7 +265,7 @@ class Velm(Method):
         from velm.shield.wrapper import ShieldedEnv
 
         ctx, cfg, st = self.ctx, self.ctx.cfg, self.state
-        shield = Shield(self.model, self.tubes, ctx.agent, state_clip=self._state_clip())
+        shield = Shield(self.model, self.tubes, ctx.agent, state_clip=self._state_clip(), horizon=ctx.card.horizon)
         if st.shield_stats:
             shield.stats = ShieldStats(**st.shield_stats)
         env = ShieldedEnv(ctx.env, shield)
