@@ -1,37 +1,40 @@
 """The runtime shield of paper Algorithm 2, over several verified tubes.
 
-A *tube* is one verified controller pi_k with its inductive boxes B^k_0..B^k_H in coordinates z = T_k s
+A *tube* is one verified controller pi_k with its inductive boxes B^k_0..B^k_{H_k} in coordinates z = T_k s
 (T_k = I unless the distillation chose modal coordinates; "s in B^k_i" means that the sound enclosure of
 T_k s lies in B^k_i). Every tube the shield holds is verified (or re-checked) for the same model with its eps,
-F(s, a) = f(s, a) + [-eps, eps], and all share one horizon H.
+F(s, a) = f(s, a) + [-eps, eps]. The episode horizon H is at most every tube's horizon: a tube with H_k > H is
+*extended* by E_k = H_k - H steps (verified past the episode, ``DistillConfig.extension``); E_k = 0 otherwise.
 
 Looped tubes. A tube whose last gain maps its last box back into one of its safe boxes, F(B^k_H, pi_k(., H-1))
-inside B^k_w with 1 <= w <= H (``VerifiedController.wrap``, proved like the boxes), never runs out of boxes: from
-B^k_H the fallback plays pi_k(., H-1) and lands in B^k_w. Its boxes are admissible at every time.
+inside B^k_w with 1 <= w <= H (here H = H_k; ``VerifiedController.wrap``, proved like the boxes), never runs out
+of boxes: from B^k_H the fallback plays pi_k(., H-1) and lands in B^k_w. Its boxes are admissible at every time.
 
 Accept rule. At state s and time t the shield lets the neural action a_NN through iff the sound enclosure of
-T_k F(s, a_NN) lies inside some box B^k_j of some tube k with j <= min(t+1, H), or with any j when tube k is
-looped (boxes whose formula loss is not 0, such as an initial box inside the unsafe set, are never targets).
+T_k F(s, a_NN) lies inside some box B^k_j of some tube k with j <= min(t + 1 + E_k, H_k), or with any j when
+tube k is looped (boxes whose formula loss is not 0, such as an initial box inside the unsafe set, are never
+targets).
 
 Fallback rule. Otherwise it plays pi_k(s, i) for a tube k and the largest admissible i with s in B^k_i
-(i <= min(t, H-1); i <= H in a looped tube, where i = H plays the gain of step H-1). The tube is the one the
-state was last proven to enter (``landing``), if s is in one of its admissible boxes, else the first tube of
-the list that has one. Each tube's boxes are inductive, F(B^k_i, pi_k(., i)) inside B^k_{i+1} (and
-F(B^k_H, pi_k(., H-1)) inside B^k_w for a looped one), so the fallback keeps the state inside the tube it uses.
+(i <= min(t + E_k, H_k - 1); i <= H_k in a looped tube, where i = H_k plays the gain of step H_k - 1). The tube
+is the one the state was last proven to enter (``landing``), if s is in one of its admissible boxes, else the
+first tube of the list that has one. Each tube's boxes are inductive, F(B^k_i, pi_k(., i)) inside B^k_{i+1}
+(and F(B^k_H, pi_k(., H-1)) inside B^k_w for a looped one), so the fallback keeps the state inside the tube it
+uses.
 
-Lemma 1 with several tubes (docs/shield-tubes.md states it in full): the invariant is "s_t lies in some box B^k_i with
-i <= t of some tube k, or in any box of a looped tube". It holds at t = 0 (B^k_0 is the initial box); an
-accepted a_NN keeps it by the accept rule (the next state lies in a B^k_j, j <= t+1, or in a looped tube's
-box); a fallback keeps it by inductiveness (the next state lies in B^k_{i+1}, i+1 <= t+1, or in a box of the
-same looped tube). Switching tubes is free because the invariant names no particular tube: any tube's box is as
-good as any other's, since all are inductive for their own controller under the same F. Every box with index
->= 1 that is a target has formula loss 0, so every state after the first satisfies the formula as long as the
-real transitions stay inside F.
+Lemma 1 with several tubes (docs/shield-tubes.md states it in full): the invariant is "s_t lies in some box
+B^k_i with i <= t + E_k of some tube k, or in any box of a looped tube". It holds at t = 0 (B^k_0 is the
+initial box); an accepted a_NN keeps it by the accept rule (the next state lies in a B^k_j, j <= t + 1 + E_k,
+or in a looped tube's box); a fallback at t < H keeps it by inductiveness (i <= t + E_k <= H_k - 1 leaves a next
+box B^k_{i+1}, i+1 <= t + 1 + E_k, or the next state lies in a box of the same looped tube). Switching tubes is
+free because the invariant names no particular tube: any tube's box is as good as any other's, since all are
+inductive for their own controller under the same F. Every box with index >= 1 that is a target has formula
+loss 0, so every state after the first satisfies the formula as long as the real transitions stay inside F.
 
-Recovery rule (s in no box B^k_i with i <= min(t, H-1) of any tube: the real system left F, or t is past the
-horizon). The a_NN test above still applies first. Otherwise the shield plays pi_k(s, i) for the box B^k_i
-(i <= min(t, H-1)) nearest to s in the width-normalised infinity distance (ties: the largest i, then the first
-tube), and counts a model-outside event. No guarantee is claimed after such an event.
+Recovery rule (s in no admissible box of any tube: the real system left F, or t is past the horizon). The a_NN
+test above still applies first. Otherwise the shield plays pi_k(s, i) for the admissible box B^k_i nearest to
+s in the width-normalised infinity distance (ties: the largest i, then the first tube), and counts a
+model-outside event. No guarantee is claimed after such an event.
 
 Rounding of the fallback action: the boxes are inductive for the exact action clip(K_z (T s) + b); the shield
 computes it in doubles. Every fallback played from inside a box is therefore put through the same sound test
@@ -168,9 +171,10 @@ class Shield:
     (e.g. a sampled exploratory one); ``shield.batch(states, t)`` does many states at once.
 
     ``verified``: one :class:`VerifiedController` or a sequence of them (the tubes, all verified for ``model``
-    with one horizon and one action range; the first is preferred when several could serve). A controller read
-    from a file (``VerifiedController.load``) is accepted only with ``spec``: its boxes are then re-checked to be
-    inductive for ``model`` and safe for ``spec`` (``VerifiedController.recheck``).
+    with one action range; the first is preferred when several could serve). ``horizon``: the episode horizon
+    (the card's), at most every tube's horizon; default the shortest tube's (then no tube is extended). A
+    controller read from a file (``VerifiedController.load``) is accepted only with ``spec``: its boxes are then
+    re-checked to be inductive for ``model`` and safe for ``spec`` (``VerifiedController.recheck``).
 
     ``landing`` is the (tube, box index) the last step's next state was proven to enter (None: not proven)."""
 
