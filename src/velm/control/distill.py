@@ -104,9 +104,9 @@ class DistillConfig:
     # is grown about its centre by these factors (smallest first) and the first grown box that is safe and
     # maps into the tube replaces it; () only tests the box as swept
     loop_growth: tuple[float, ...] = (1.5, 2.0, 3.0, 5.0, 8.0)
-    # extended tubes (velm addition, docs/shield-tubes.md): a verified tube is continued past its horizon H with
-    # its last gain for up to round(extension * H) more safe boxes; the shield admits an extended tube's boxes that
-    # many steps ahead of time. 0 keeps the tube at H steps
+    # extended tubes (velm addition, docs/shield-tubes.md): a verified tube that does not loop is continued past
+    # its horizon H with its last gain for up to round(extension * H) more safe boxes; the shield admits an extended
+    # tube's boxes that many steps ahead of time. 0 keeps the tube at H steps
     extension: float = 1.0
 
     def __post_init__(self) -> None:
@@ -1072,13 +1072,20 @@ def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any,
                   f"max box loss {float(np.max(bl[1:])):.3g}); this indicates an inconsistent reachability result")
         return SynthesisFailure(reason, ctrl, float(np.max(bl[1:])), history, seconds, prob.reach_calls, iterations,
                                 start_label, start_stats, clock.tripped)
-    extra = round(cfg.extension * H)
-    if extra > 0:
-        ctrl, ctrl_z, boxes, bl = _extended(model, ctrl, ctrl_z, boxes, bl, spec, prob, coords, extra)
-    start_stats["extension"] = ctrl.horizon - H
     closed, closed_loss, wrap, grown = close_tube(model, ctrl_z, boxes, bl, spec, prob.reach_kw, coords,
                                                   cfg.loop_growth)
     prob.reach_calls += 1
+    extra = round(cfg.extension * H)
+    if wrap is None and extra > 0:
+        # a looped tube is admissible at every index and time already (and its B_H may have been grown, which
+        # an extension from the swept B_H would lose); any other tube is extended, then tested for a loop again
+        longer = _extended(model, ctrl, ctrl_z, boxes, bl, spec, prob, coords, extra)
+        if longer[0].horizon > H:
+            ctrl, ctrl_z, boxes, bl = longer
+            closed, closed_loss, wrap, grown = close_tube(model, ctrl_z, boxes, bl, spec, prob.reach_kw, coords,
+                                                          cfg.loop_growth)
+            prob.reach_calls += 1
+    start_stats["extension"] = ctrl.horizon - H
     if grown:   # B_H was grown: the whole family is checked again before it is kept
         ok, _ = check_inductive(model, ctrl_z, closed, prob.reach_kw, coords)
         prob.reach_calls += 1
