@@ -4,8 +4,9 @@ For every step of the epoch's saved real episodes where the shield replaced the 
 action is proposed again (the run's agent, deterministic) and the sound enclosure of its next state is placed
 against the epoch's tubes:
 
-- ``later index``: the enclosure lies in a safe box B_i of some tube, but only at indices i > t + 1, which the
-  time rule of Lemma 1 forbids (``ahead by``: the smallest such i - (t + 1));
+- ``later index``: the enclosure lies in a safe box B_i of some tube k, but only at indices i > t + 1 + E_k, which
+  the time rule of Lemma 1 forbids (E_k: the steps tube k was extended past the episode; ``ahead by``: the
+  smallest such i - (t + 1 + E_k));
 - ``outside``: it lies in no safe box of any tube.
 
 Prints one markdown row per run.
@@ -41,13 +42,17 @@ def classify(run_dir: str) -> dict:
             s = states[t]
             a = np.clip(policy.propose(s), shield.low, shield.high)
             lo, hi = shield.enclosure.batch(s[None], a[None])
-            # the shield's own containment test, over every index of every tube: (tubes, H + 1)
-            fits = shield._fits_batch(lo, hi, np.array([shield.H]), shield.H + 1, True)[0].any(axis=0)
+            # the shield's own containment test, over every index of every tube: (tubes, Hmax + 1)
+            every = np.full((1, shield.n_tubes), shield.Hmax)
+            fits = shield._fits_batch(lo, hi, every, shield.Hmax + 1, True)[0]
             if not fits.any():
                 out["outside"] += 1
             else:
                 out["later index"] += 1
-                ahead.append(int(np.argmax(fits)) - (int(t) + 1))
+                # per tube with a box: its first such index past the time rule's bound t + 1 + E_k
+                firsts = [int(np.argmax(row)) - (int(t) + 1 + int(shield._slack[k]))
+                          for k, row in enumerate(fits) if row.any()]
+                ahead.append(min(firsts))
     out["ahead by (median)"] = float(np.median(ahead)) if ahead else None
     return out
 

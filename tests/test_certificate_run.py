@@ -23,6 +23,7 @@ def test_a_training_run_writes_checkable_certificates(tmp_path):
     assert controllers and certificates == controllers
     rows = summaries(run)
     assert [f"epoch_{r['epoch']}.json" for r in rows] == certificates
+    assert any(r["horizon"] > 40 for r in rows)     # an extended tube's certificate is among those re-proved
     for r in rows:
         cert = json.loads(r["path"].read_text())
         ctrl = json.loads((run / "controllers" / r["path"].name).read_text())
