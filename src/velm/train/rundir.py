@@ -36,8 +36,8 @@ METRICS_COLUMNS = [
 EPOCH_COLUMNS = [
     "epoch", "model_seconds", "network_seconds", "shield_seconds", "relearned", "eps_max", "delta_model",
     "confidence", "theorem1_bound", "verification", "verify_iterations", "reach_calls", "imitation_loss",
-    "start", "b0_widened", "order", "tubes", "looped", "extended", "network_share", "real_episodes", "cumulative_unsafe_steps",
-    "note",
+    "start", "b0_widened", "order", "tubes", "looped", "extended", "network_share", "real_episodes",
+    "cumulative_unsafe_steps", "note",
 ]
 
 
