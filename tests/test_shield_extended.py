@@ -125,9 +125,13 @@ def test_lemma1_with_an_extended_tube_beside_a_plain_one():
         assert in_tubes(tubes, X[t], t).all(), f"a state left every tube at step {t}"
     st = shield.stats
     assert st.model_outside == 0 and st.unproven_fallbacks == 0 and 0 < st.interventions < st.steps
-    ahead = np.any((X[1:, :, None] >= LONG.boxes[None, None, :, 0, 0]) & (X[1:, :, None] <= LONG.boxes[None, None, :, 0, 1])
-                   & (np.arange(H + EXTRA + 1)[None, None] > np.arange(1, H + 1)[:, None, None] + 0), axis=-1)
-    assert ahead.any()        # the extension was used: some state was in a box later than its time
+    # the extension was used: some state s_t was only in boxes of the extended tube with an index above t
+    lo, hi = LONG.boxes[:, 0, 0], LONG.boxes[:, 0, 1]
+    used = False
+    for t in range(1, H + 1):
+        inside = (X[t][:, None] >= lo[None]) & (X[t][:, None] <= hi[None])          # (n, H + EXTRA + 1)
+        used |= bool((inside.any(axis=1) & ~inside[:, :t + 1].any(axis=1)).any())
+    assert used
 
 
 @pytest.mark.parametrize("claimed_episode", [H - 2, H - 3])
