@@ -24,7 +24,8 @@ def _epoch(epoch, verification, start="", imitation="", widened="", tubes="", sh
 
 
 def test_verification_rows_count_epochs_after_the_random_phase():
-    a = SimpleNamespace(epochs=[_epoch(0, "n/a"), _epoch(1, "verified", "least squares", "0.5", "0.1", "1", "0.8", "1", "1"),
+    a = SimpleNamespace(epochs=[_epoch(0, "n/a"),
+                                _epoch(1, "verified", "least squares", "0.5", "0.1", "1", "0.8", "1", "1"),
                                 _epoch(2, "failed (previous controller reused)", "earlier tube", "", "", "1", "0.4")])
     b = SimpleNamespace(epochs=[_epoch(0, "n/a"), _epoch(1, "verified", "anchor LQR r=1", "1.5", "0.0", "1", "0.2"),
                                 _epoch(2, "failed (no exploration)", "", "", "", "0", "")])

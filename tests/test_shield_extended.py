@@ -2,8 +2,9 @@
 
 Hand-made one-state model x' = x + u + e, |e| <= 0.05, u in [-1, 1], safe set -1 <= x <= 3, episode horizon
 H = 6. The open-loop tube u = 0.25 from B_0 = [-0.1, 0.1] has the boxes B_i = 0.25 i + [-r_i, r_i],
-r_i = 0.1 + 0.05 i (plus 1e-6 i, so that F(B_i, 0.25) lies inside B_{i+1} with room for rounding). Held for more steps, B_7, B_8, B_9 stay safe
-(B_9 = [1.7, 2.8]) and B_10 = [1.9, 3.1] does not: the tube extends by exactly 3 steps.
+r_i = 0.1 + 0.05 i (plus 1e-6 i, so that F(B_i, 0.25) lies inside B_{i+1} with room for rounding). Held for
+more steps, B_7, B_8, B_9 stay safe (B_9 = [1.7, 2.8]) and B_10 = [1.9, 3.1] does not: the tube extends by
+exactly 3 steps.
 - ``extend_tube`` finds those 3 boxes (to rounding) and the extended family is inductive;
 - the time rule: at time t an extended tube's box B_j is a target for j <= t + 1 + 3, a plain tube's for
   j <= t + 1;

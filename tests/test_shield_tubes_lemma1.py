@@ -2,8 +2,9 @@
 model (different distilled policies, one in modal and one in the state's own coordinates) shield 1000 rollouts
 in the model with noise inside +-eps and an adversarial proposal policy; no state is unsafe and every state s_t
 lies in some box B^k_i, i <= t + E_k, of some tube k (E_k: the steps tube k was extended past the episode
-horizon), or in any box of a looped tube (one whose last gain maps B_H back into the tube). A second pass runs single steps (the path that remembers the tube the state is in) and
-checks that the tubes are actually switched between."""
+horizon), or in any box of a looped tube (one whose last gain maps B_H back into the tube). A second pass runs
+single steps (the path that remembers the tube the state is in) and checks that the tubes are actually switched
+between."""
 
 import numpy as np
 import pytest
