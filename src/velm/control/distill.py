@@ -37,8 +37,8 @@ from velm.control.anchors import (anchor_label, blend, box_proxy, constant_ancho
                                   time_switched)
 from velm.control.coords import Coordinates, closed_loop_matrix, identity_coordinates, modal_coordinates
 from velm import configtree
-from velm.control.inductive import (InductiveSets, box_losses, check_inductive, clip_excess, close_tube,
-                                   extend_tube, inductive_sweep, terminal_wrap)
+from velm.control.inductive import (InductiveSets, box_losses, check_inductive, close_tube, extend_tube,
+                                   inductive_sweep, safe_prefix, terminal_wrap)
 from velm.control.linear import TimeVaryingLinear
 from velm.control.policy import as_batch_policy, rollout
 from velm.errors import ConfigError, VerificationFailed
@@ -583,15 +583,7 @@ class _Problem:
 
     def safe_prefix(self, sets: InductiveSets, coords: Coordinates) -> int:
         """How many boxes after B_0 of a (possibly stopped) single sweep are safe: boxes 1..v have loss 0."""
-        boxes = sets.boxes[0]
-        finite = np.all(np.isfinite(boxes), axis=(-2, -1))
-        f = int(np.argmin(finite)) if not finite.all() else len(finite)
-        sb = coords.to_s(boxes[:f])
-        loss = box_losses(self.spec, sb)
-        if not coords.identity and self.state_clip is not None:
-            loss = loss + clip_excess(sb, self.state_clip)
-        bad = np.flatnonzero(loss[1:] > 0.0)
-        return int(bad[0]) if bad.size else f - 1
+        return safe_prefix(sets, self.spec, coords, self.state_clip)
 
     def anchor_coordinates(self, K: np.ndarray, b: np.ndarray) -> Coordinates:
         """The modal coordinates of an anchor's closed loop (K (H, m, n), b (H, m)), near-repeated real

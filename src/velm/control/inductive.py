@@ -29,7 +29,7 @@ from velm.errors import ReachError
 from velm.reach.options import ReachOptions, Status
 
 __all__ = ["InductiveSets", "inductive_sweep", "check_inductive", "extend_tube", "terminal_wrap", "box_losses",
-           "clip_excess", "reach_options"]
+           "clip_excess", "safe_prefix", "reach_options"]
 
 log = logging.getLogger(__name__)
 
@@ -76,11 +76,13 @@ def _reach_batch():
 
 def inductive_sweep(model, K: np.ndarray, b: np.ndarray, low: np.ndarray, high: np.ndarray,
                     init_box: np.ndarray, spec, options: dict | None = None,
-                    coords: Coordinates | None = None, stop_at_violation: bool = False) -> InductiveSets:
+                    coords: Coordinates | None = None, stop_at_violation: bool = False,
+                    in_coords: bool = False) -> InductiveSets:
     """Forward sweep of one-step images for P controllers: K (P, H, m, n), b (P, H, m) acting on s.
 
     With ``coords`` (z = T s) the boxes live in z: ``boxes`` are z-boxes, the model is the z-model and the gains
-    are K T^-1; the formula is checked on the s-space enclosures of the z-boxes. The loss of controller p is
+    are K T^-1; the formula is checked on the s-space enclosures of the z-boxes. With ``in_coords`` the gains
+    and ``init_box`` are given in z already (a sweep continued from a z-box, :func:`extend_tube`). The loss of controller p is
     max over steps 1..H of the sound box loss (inf if a one-step image could not be computed: divergence or a
     possibly vanishing denominator). With ``stop_at_violation`` a controller's sweep ends at the first box with
     a positive loss, whose loss is then reported (a cheaper yes/no check; ``ok`` is False for it).
@@ -101,8 +103,9 @@ def inductive_sweep(model, K: np.ndarray, b: np.ndarray, low: np.ndarray, high: 
         zmodel = coords.model(model)
         options["jacobian"] = coords.jacobian(zmodel)
         model = zmodel
-        K = coords.gains(K)
-        init_box = coords.to_z(init_box)
+        if not in_coords:
+            K = coords.gains(K)
+            init_box = coords.to_z(init_box)
     boxes = np.full((P, H + 1, n, 2), np.nan)
     boxes[:, 0] = init_box
     ok = np.ones(P, dtype=bool)
@@ -141,6 +144,22 @@ def inductive_sweep(model, K: np.ndarray, b: np.ndarray, low: np.ndarray, high: 
     seconds = time.perf_counter() - t_start
     log.debug("inductive sweep of %d controllers over %d steps: %.3fs", P, H, seconds)
     return InductiveSets(boxes, ok, loss, step_loss, calls, seconds)
+
+
+def safe_prefix(sets: InductiveSets, spec, coords: Coordinates | None = None, state_clip: Any = None) -> int:
+    """How many boxes after B_0 of the first sweep of ``sets`` (possibly stopped at a violation or a divergence)
+    are safe: boxes 1..v have formula loss 0, computed again soundly on their s-space enclosures (and, in
+    transformed coordinates, none sticks out of ``state_clip``)."""
+    boxes = sets.boxes[0]
+    finite = np.all(np.isfinite(boxes), axis=(-2, -1))
+    f = int(np.argmin(finite)) if not finite.all() else len(finite)
+    transformed = coords is not None and not coords.identity
+    sb = coords.to_s(boxes[:f]) if transformed else boxes[:f]
+    loss = box_losses(spec, sb)
+    if transformed and state_clip is not None:
+        loss = loss + clip_excess(sb, state_clip)
+    bad = np.flatnonzero(~(loss[1:] == 0.0))       # a NaN loss is not a proof of safety either
+    return int(bad[0]) if bad.size else f - 1
 
 
 def clip_excess(s_boxes: np.ndarray, clip: Any) -> np.ndarray:
@@ -210,10 +229,10 @@ def check_inductive(model, controller, boxes: np.ndarray, options: dict | None =
 def extend_tube(model, controller, boxes: np.ndarray, spec, options: dict | None = None,
                 coords: Coordinates | None = None, steps: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Up to ``steps`` boxes B_{H+1}, B_{H+2}, ... after the last box B_H of a tube, with the gain of step H-1
-    held: B_{H+k+1} is the sound one-step image of B_{H+k} (the same call as one step of
-    :func:`inductive_sweep`, in the boxes' coordinates, from the box B_H itself). The sweep ends before the first
-    image that is not safe (formula loss above 0, or outside the clip box in transformed coordinates) or that
-    could not be computed. Returns (boxes (E, n, 2), their losses (E,)), E <= ``steps``, every loss 0.
+    held: :func:`inductive_sweep` continued from the box B_H itself, in the boxes' coordinates (``controller``
+    acts on them), stopped at its first violation; the boxes before the first one that is not safe (formula
+    loss above 0, or outside the clip box in transformed coordinates) or that could not be computed are kept.
+    Returns (boxes (E, n, 2), their losses (E,)), E <= ``steps``, every loss 0.
 
     Each new box is inductive for the held gain by construction, so the tube B_0..B_{H+E} with the controller
     extended by E copies of its last step is inductive; the caller re-checks the whole family all the same."""
@@ -222,31 +241,15 @@ def extend_tube(model, controller, boxes: np.ndarray, spec, options: dict | None
     n = boxes.shape[-2]
     if boxes.shape[0] != H + 1:
         raise ReachError(f"need H+1 = {H + 1} boxes for a controller of horizon {H}, got {boxes.shape[0]}")
-    out = np.empty((0, n, 2))
+    steps = int(steps)
     if steps <= 0 or not np.all(np.isfinite(boxes[-1])):
-        return out, np.zeros(0)
-    reach_batch = _reach_batch()
-    zmodel, opts, clip = _in_coordinates(model, options, coords)
-    transformed = coords is not None and not coords.identity
-    K, b = controller.K[H - 1:H][None], controller.b[H - 1:H][None]
-    found = []
-    box = boxes[-1]
-    for _ in range(int(steps)):
-        res = reach_batch(zmodel, K, b, controller.low, controller.high, box[None], 1, **opts)
-        nxt = _inflate(np.asarray(res.boxes, dtype=float)[0, 1])
-        if res.status[0] != Status.OK or not np.all(np.isfinite(nxt)):
-            break
-        sb = coords.to_s(nxt[None]) if transformed else nxt[None]
-        loss = box_losses(spec, sb)
-        if clip is not None:
-            loss = loss + clip_excess(sb, clip)
-        if not float(loss[0]) == 0.0:
-            break
-        found.append(nxt)
-        box = nxt
-    if not found:
-        return out, np.zeros(0)
-    return np.stack(found), np.zeros(len(found))
+        return np.empty((0, n, 2)), np.zeros(0)
+    K = np.repeat(controller.K[H - 1:H], steps, axis=0)[None]
+    b = np.repeat(controller.b[H - 1:H], steps, axis=0)[None]
+    sets = inductive_sweep(model, K, b, controller.low, controller.high, boxes[-1], spec, options, coords,
+                           stop_at_violation=True, in_coords=True)
+    E = safe_prefix(sets, spec, coords, (options or {}).get("state_clip"))
+    return sets.boxes[0, 1:E + 1].copy(), np.zeros(E)
 
 
 def _loop_targets(model, controller, boxes: np.ndarray, box_loss: np.ndarray, lasts: np.ndarray,

@@ -100,7 +100,7 @@ class ShieldStats:
 class _Tube:
     """One verified controller prepared for the per-step tests (lists for the pure-Python fast path)."""
 
-    def __init__(self, verified: VerifiedController, n_state: int):
+    def __init__(self, verified: VerifiedController, n_state: int, episode_horizon: int):
         ctrl = verified.controller
         boxes = np.asarray(verified.boxes, dtype=float)
         if boxes.shape != (ctrl.horizon + 1, n_state, 2):
@@ -115,7 +115,7 @@ class _Tube:
         self.ok_rows = (np.asarray(verified.box_loss, dtype=float) == 0.0).tolist()
         H = ctrl.horizon
         self.H = H
-        self.slack = 0                 # H - the episode horizon (an extended tube's steps past it); set by Shield
+        self.slack = H - episode_horizon     # the steps an extended tube was verified past the episode (>= 0)
         self.wrap = verified.wrap
         if self.wrap is not None and not (isinstance(self.wrap, (int, np.integer)) and 1 <= self.wrap <= H
                                           and self.ok_rows[self.wrap]):
@@ -197,9 +197,7 @@ class Shield:
         self.verified, self.controller = checked[0], first     # the preferred tube (one-tube code reads these)
         self.H = H                       # the episode horizon: Lemma 1 covers t < H
         self.low, self.high = first.low, first.high
-        self._tubes = [_Tube(v, model.n_state) for v in checked]
-        for tb in self._tubes:
-            tb.slack = tb.H - H
+        self._tubes = [_Tube(v, model.n_state, H) for v in checked]
         self._horizons = np.array(horizons)                                            # (K,)
         self._slack = self._horizons - H                                                # (K,)
         self.Hmax = max(horizons)
