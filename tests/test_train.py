@@ -319,3 +319,43 @@ def test_tensorboard_logs_the_safety_scalars_next_to_sacs(tmp_path):
     returns = [e.value for e in acc.Scalars("real/return")]
     assert returns == pytest.approx([float(m["return"]) for m in metrics], rel=1e-6)
     assert result.summary["theorem1_bound"] is not None and 0.0 <= result.summary["theorem1_bound"] <= 1.0
+
+
+@pytest.mark.parametrize("keep_best", [True, False])
+def test_training_ends_with_the_networks_of_its_best_evaluation(monkeypatch, keep_best):
+    """The model evaluations are scripted (best at the second of four): with sac.keep_best the agent ends with
+    the actor and critics it had at that evaluation, without it with the last ones."""
+    from types import SimpleNamespace
+
+    import stable_baselines3.common.evaluation as sb3_eval
+    import torch
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from velm.benchmarks import card, make
+    from velm.train import agent as agent_mod
+
+    cfg = apply_overrides(preset("pendulum"), {"sac.keep_best": keep_best, "sac.net_arch": "8,8",
+                                               "sac.eval_every": 50, "sac.learning_starts": 10,
+                                               "sac.patience": 3, "sac.n_envs": 1})
+    events = []
+    ctx = SimpleNamespace(cfg=cfg, card=card("pendulum"), state=SimpleNamespace(epoch=1), agent=None, tb=None,
+                          rd=SimpleNamespace(event=lambda name, **kw: events.append((name, kw)),
+                                             path=None),
+                          progress=lambda info: None)
+    monkeypatch.setattr(agent_mod, "model_env", lambda ctx, model, n, seed: DummyVecEnv([lambda: make("pendulum")]))
+    monkeypatch.setattr(agent_mod, "_attach_logger", lambda ctx, agent: None)
+    script, seen = iter([-10.0, -3.0, -7.0, -5.0, -6.0]), []
+
+    def scripted(agent, env, **kw):
+        seen.append({k: v.clone() for k, v in agent.policy.state_dict().items()})
+        return next(script), 0.0
+
+    monkeypatch.setattr(sb3_eval, "evaluate_policy", scripted)
+    agent_mod.train_on_model(ctx, model=None, steps=500)
+    assert len(seen) == 5                                # stopped by patience 3 after the best (the second)
+    final = ctx.agent.policy.state_dict()
+    expected = seen[1] if keep_best else seen[-1]
+    assert all(torch.equal(final[k], expected[k]) for k in final)
+    assert not all(torch.equal(seen[1][k], seen[-1][k]) for k in final)   # training did change them
+    kept = [kw for name, kw in events if name == "sac_best_kept"]
+    assert kept == ([{"epoch": 1, "steps": 100, "best": -3.0, "trained": 250}] if keep_best else [])

@@ -4,6 +4,7 @@ and feed it real transitions."""
 
 from __future__ import annotations
 
+import copy
 import io
 import os
 import time
@@ -131,6 +132,21 @@ def load_sac(ctx, env: Any):
     return agent
 
 
+def _networks(agent: Any, backend: str) -> Any:
+    """A copy of ``agent``'s actor and critics (with their optimiser states), for :func:`_put_back`."""
+    if backend == "sbx":
+        return agent.policy.actor_state, agent.policy.qf_state   # JAX train states are immutable
+    return copy.deepcopy(agent.policy.state_dict())
+
+
+def _put_back(agent: Any, backend: str, saved: Any) -> None:
+    """Restore the networks :func:`_networks` copied."""
+    if backend == "sbx":
+        agent.policy.actor_state, agent.policy.qf_state = saved
+    else:
+        agent.policy.load_state_dict(saved)
+
+
 def model_env(ctx, model: Any, n_envs: int, seed: int):
     """The vectorised learned-model environment (F = f plus noise in +-eps) of the run's card, with the learned
     reward when the card's reward is the environment's own (``ctx.model_reward``)."""
@@ -141,7 +157,8 @@ def model_env(ctx, model: Any, n_envs: int, seed: int):
 
 def train_on_model(ctx, model: Any, steps: int) -> float:
     """Train ``ctx.agent`` (created on first use) on the learned model for up to ``steps`` model steps, with
-    early stopping on the model's deterministic evaluation return; returns the seconds spent."""
+    early stopping on the model's deterministic evaluation return; with ``sac.keep_best`` the agent ends with
+    the networks of its best evaluation in this call. Returns the seconds spent."""
     from stable_baselines3.common.evaluation import evaluate_policy
     from stable_baselines3.common.vec_env import VecMonitor
 
@@ -154,6 +171,7 @@ def train_on_model(ctx, model: Any, steps: int) -> float:
         ctx.agent.set_env(env)
     eval_env = VecMonitor(model_env(ctx, model, 1, 10_007 + ctx.cfg.seed))
     stopper, done = EarlyStopping(s.patience), 0
+    best_networks, best_steps = None, 0
     while done < steps:
         chunk = min(s.eval_every, steps - done)
         ctx.agent.learn(total_timesteps=chunk, reset_num_timesteps=False, progress_bar=False)
@@ -161,9 +179,15 @@ def train_on_model(ctx, model: Any, steps: int) -> float:
         mean, _ = evaluate_policy(ctx.agent, eval_env, n_eval_episodes=s.eval_episodes, deterministic=True)
         ctx.rd.event("sac_eval", epoch=epoch, steps=done, mean_return=float(mean))
         ctx.progress({"kind": "sac", "epoch": epoch, "steps": done, "of": steps, "return": float(mean)})
-        if stopper.update(float(mean)):
+        stop = stopper.update(float(mean))
+        if s.keep_best and stopper.stale == 0 and stopper.best is not None:
+            best_networks, best_steps = _networks(ctx.agent, s.backend), done
+        if stop:
             ctx.rd.event("sac_early_stop", epoch=epoch, steps=done, best=stopper.best)
             break
+    if best_networks is not None and best_steps != done:
+        _put_back(ctx.agent, s.backend, best_networks)
+        ctx.rd.event("sac_best_kept", epoch=epoch, steps=best_steps, best=stopper.best, trained=done)
     return time.perf_counter() - t0
 
 

@@ -42,6 +42,8 @@ class SACConfig:
     eval_every: int = 2_000            #: model steps between evaluations for early stopping
     eval_episodes: int = 4             #: model episodes per evaluation
     patience: int = 3                  #: evaluations without improvement before stopping the epoch early
+    #: end each training call with the network of its best evaluation (not the last one)
+    keep_best: bool = True
     backend: str = "sb3"               #: a name of SAC_BACKENDS
 
     def __post_init__(self) -> None:
