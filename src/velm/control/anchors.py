@@ -5,7 +5,8 @@ with the artifact's small step rarely repairs it within a few iterations. This m
 points for the same search: the LQR gains of the model's linearisation at an equilibrium (joint fixed point
 (s*, u*) of the model near an operating point) for a geometric range of control weights R = r * I (small r:
 aggressive feedback, which noise needs), open-loop constant actions (the centre and the bounds of the action
-box), and the blends theta_w = (1 - w) theta_LS + w theta_anchor.
+box), tracking controllers (time-varying LQR about pi_NN's own mean rollout on the model: its actions along
+that rollout, plus feedback toward it), and the blends theta_w = (1 - w) theta_LS + w theta_anchor.
 
 Nothing here is trusted: every candidate is verified by the caller (flowpipe, then inductive boxes).
 """
@@ -21,7 +22,7 @@ import scipy.optimize
 from velm.control.lqr import dlqr, linearise
 from velm.errors import ConfigError
 
-__all__ = ["fixed_point", "lqr_anchors", "constant_anchors", "blend", "time_switched", "switch_times", "anchor_label"]
+__all__ = ["fixed_point", "lqr_anchors", "tracking_anchors", "constant_anchors", "blend", "time_switched", "switch_times", "anchor_label"]
 
 log = logging.getLogger(__name__)
 
@@ -118,6 +119,73 @@ def lqr_anchors(model: Any, points: Sequence[np.ndarray], low: np.ndarray, high:
     return np.stack(Ks), np.stack(bs), infos
 
 
+def trajectory_jacobians(model: Any, states: np.ndarray, actions: np.ndarray, step: float = 1e-6
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """A_t = df/ds and B_t = df/da at (states[t], actions[t]) for all t at once, by central differences of
+    ``model.predict`` (relative step ``step``). Returns (T, n, n) and (T, n, m); nothing here needs to be exact,
+    the controllers built from them are verified by the caller."""
+    S, U = np.asarray(states, float), np.asarray(actions, float)
+    T, n = S.shape
+    A, B = np.empty((T, n, n)), np.empty((T, n, U.shape[1]))
+    for wrt_state, block, X in ((True, A, S), (False, B, U)):
+        for i in range(X.shape[1]):
+            h = step * np.maximum(1.0, np.abs(X[:, i]))
+            up, down = X.copy(), X.copy()
+            up[:, i] += h
+            down[:, i] -= h
+            with np.errstate(all="ignore"):
+                diff = (model.predict(up, U) - model.predict(down, U)) if wrt_state else \
+                    (model.predict(S, up) - model.predict(S, down))
+            block[:, :, i] = diff / (2.0 * h[:, None])
+    return A, B
+
+
+def tracking_anchors(model: Any, states: np.ndarray, actions: np.ndarray, weights: Sequence[float],
+                     damping: Sequence[float] = (1.0,)) -> tuple[np.ndarray, np.ndarray, list[dict]]:
+    """Time-varying LQR controllers that track a nominal trajectory: a_t = u_t + G_t (s - x_t).
+
+    ``states`` (H, n) and ``actions`` (H, m): pi_NN's mean rollout on the model and its (clipped) actions
+    there, so along that rollout the controller plays the network's own actions. G_t = -K_t from the
+    backward Riccati recursion of the linearisations (A_t, B_t) along it (:func:`trajectory_jacobians`), with
+    Q = diag(q), q = rho on the actuated states and 1 elsewhere (as in :func:`lqr_anchors`), R = r I, and
+    P_H = Q. Returns K (P, H, m, n), b (P, H, m) in the TimeVaryingLinear convention and one info dict per
+    anchor (``tracking``: True, ``source``: -2). A recursion that is not finite gives no anchor."""
+    X, U = np.asarray(states, float), np.asarray(actions, float)
+    H, n = X.shape
+    m = U.shape[1]
+    if H == 0 or not (np.all(np.isfinite(X)) and np.all(np.isfinite(U))):
+        return np.empty((0, H, m, n)), np.empty((0, H, m)), []
+    A, B = trajectory_jacobians(model, X, U)
+    if not (np.all(np.isfinite(A)) and np.all(np.isfinite(B))):
+        log.debug("tracking anchors: the linearisation along the network's rollout is not finite")
+        return np.empty((0, H, m, n)), np.empty((0, H, m)), []
+    scale = max(1.0, float(np.max(np.abs(B))))
+    actuated = np.any(np.abs(B) > 1e-12 * scale, axis=(0, 2))
+    Ks, bs, infos = [], [], []
+    for rho, r in ((rho, r) for rho in damping for r in weights):
+        Q = np.diag(np.where(actuated, rho, 1.0))
+        R = r * np.eye(m)
+        P, G = Q.copy(), np.empty((H, m, n))
+        try:
+            with np.errstate(all="ignore"):
+                for t in range(H - 1, -1, -1):
+                    BtP = B[t].T @ P
+                    G[t] = np.linalg.solve(R + BtP @ B[t], BtP @ A[t])
+                    P = Q + A[t].T @ P @ (A[t] - B[t] @ G[t])
+                    P = 0.5 * (P + P.T)
+        except np.linalg.LinAlgError as exc:
+            log.debug("tracking anchor r=%g rho=%g: %s", r, rho, exc)
+            continue
+        if not np.all(np.isfinite(G)):
+            continue
+        Ks.append(-G)
+        bs.append(U + np.einsum("hmn,hn->hm", G, X))
+        infos.append({"tracking": True, "r": float(r), "rho": float(rho), "source": -2})
+    if not Ks:
+        return np.empty((0, H, m, n)), np.empty((0, H, m)), []
+    return np.stack(Ks), np.stack(bs), infos
+
+
 def constant_anchors(low: np.ndarray, high: np.ndarray, horizon: int, n_state: int
                      ) -> tuple[np.ndarray, np.ndarray, list[dict]]:
     """Open-loop anchors a_t = c: c the centre of the action box, and for each action k, c with action k at its
@@ -184,6 +252,8 @@ def anchor_label(info: dict) -> str:
     """A short, comma-free description of an anchor (for ``start`` and epochs.csv)."""
     if "earlier" in info:
         return f"earlier controller of epoch {info['earlier']}"
+    if "tracking" in info:
+        return f"tracking LQR r={info['r']:g} rho={info['rho']:g} along the network's rollout"
     if "constant" in info:
         return "constant action [" + " ".join(f"{x:.3g}" for x in info["constant"]) + "]"
     point = " ".join(f"{x:.3g}" for x in info["point"])

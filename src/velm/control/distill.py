@@ -34,7 +34,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from velm.control.anchors import (anchor_label, blend, box_proxy, constant_anchors, lqr_anchors, switch_times,
-                                  time_switched)
+                                  time_switched, tracking_anchors)
 from velm.control.coords import Coordinates, closed_loop_matrix, identity_coordinates, modal_coordinates
 from velm import configtree
 from velm.control.inductive import (InductiveSets, box_losses, check_inductive, close_tube, extend_tube,
@@ -84,6 +84,11 @@ class DistillConfig:
     anchor_damping: tuple[float, ...] = (1.0, 10.0)   # Q weight of the actuated states (velocities)
     blend_ws: tuple[float, ...] = (0.25, 0.5, 0.75, 1.0)  # theta_w = (1 - w) theta_LS + w theta_anchor
     anchor_checks: int = 8                            # candidates checked on inductive boxes (early exit)
+    # tracking starts (velm addition, docs/shield.md): time-varying LQR about pi_NN's mean model rollout, which
+    # plays the network's own actions along it; R = r I for r in tracking_r, Q as for the LQR anchors
+    tracking_r: tuple[float, ...] = (10.0, 1.0, 0.1)
+    tracking_damping: tuple[float, ...] = (1.0, 10.0)
+    tracking_checks: int = 2                          # failing tracking candidates swept in other coordinates
     #: constant-action anchors: a = the centre of the action box, and each action at its low and its high bound
     #: with the others at the centre (a strong first push is what lalo's escape from its initial box needs)
     constant_anchors: bool = True
@@ -125,6 +130,9 @@ class DistillConfig:
             raise ConfigError(f"extension must be in [0, 4] (a fraction of the horizon), got {self.extension}")
         if any(not (1.0 < f and math.isfinite(f)) for f in self.loop_growth):
             raise ConfigError(f"loop_growth factors must be finite and above 1, got {list(self.loop_growth)}")
+        if self.tracking_checks < 0 or any(not (r > 0 and math.isfinite(r)) for r in self.tracking_r) \
+                or any(not (q > 0 and math.isfinite(q)) for q in self.tracking_damping):
+            raise ConfigError("tracking_checks must be >= 0, tracking_r and tracking_damping positive and finite")
         if self.anchor_checks < 0 or any(not 0.0 < w <= 1.0 for w in self.blend_ws) or \
                 any(not r > 0 for r in self.anchor_r) or any(not q > 0 for q in self.anchor_damping):
             raise ConfigError("anchor_checks must be >= 0, blend_ws in (0, 1], anchor_r and anchor_damping positive")
@@ -418,7 +426,8 @@ class _Problem:
         fraction of the spread of all visited states) make the fit a local linearisation of pi_NN."""
         states, actions = rollout(self.model, lambda S, t: self.pi_clipped(S), self.S0, self.H, self.low,
                                   self.high, self.noise, self.state_clip)
-        self.pi_final = states[-1].mean(axis=0)
+        self.pi_mean = states.mean(axis=1)           # (H + 1, n): the network's mean rollout on the model
+        self.pi_final = self.pi_mean[-1]
         cfg = self.cfg
         spread = states.reshape(-1, states.shape[-1]).std(axis=0)
         self.spread = np.maximum(spread, 1e-3 * np.maximum(np.abs(states).max(axis=(0, 1)), 1e-3))
@@ -601,6 +610,7 @@ class _Problem:
         and statistics (``stats["start"]`` names the start). In this order, the first that verifies wins:
 
         1. theta_LS alone (a well-trained pi_NN: the anchors cost nothing);
+        1b. tracking controllers (:meth:`tracking_start`): time-varying LQR about pi_NN's mean model rollout;
         2. time-switched controllers (:meth:`switched_start`): theta_LS for t < t_s, then an LQR anchor toward
            the network's end state on the model; the largest t_s that verifies wins (the most network-like);
         3. blends (1 - w) theta_LS + w theta_anchor (w = 1: the anchor itself), all evaluated in ONE flowpipe
@@ -629,6 +639,7 @@ class _Problem:
         else:
             prefix = self.safe_prefix(self._sweep(K, b, ident, stop_at_violation=True), ident)
         stats["ls_safe_prefix"] = prefix
+        tracked = self.tracking_start(stats, clock)
         points = [self.init_box.mean(axis=1)]
         toward_network = np.all(np.isfinite(self.pi_final)) and bool(np.all(self.spec.holds(self.pi_final[None])))
         if toward_network:
@@ -652,7 +663,9 @@ class _Problem:
             found = self.switched_start(K[0], b[0], Ka[targets], ba[targets], [infos[a] for a in targets],
                                         prefix, stats, clock)
             if found is not None:
-                return found
+                return found if tracked is None else self.more_used(tracked, found, stats)
+        if tracked is not None:
+            return tracked
         thetas = np.stack([_pack(k, bb) for k, bb in zip(Ka, ba)])
         closed = [a for a, info in enumerate(infos) if "constant" not in info]
         cands, labels = blend(theta_ls, thetas[closed], cfg.blend_ws)
@@ -718,6 +731,61 @@ class _Problem:
         log.info("anchored start: none verified (%d checked); starting from %s, safety loss %.4g",
                  stats["checked"], stats["start"], best_loss)
         return cands[best_i].copy(), None, stats
+
+    def tracking_start(self, stats: dict, clock: "_Clock"):
+        """Tracking candidates (:func:`velm.control.anchors.tracking_anchors`): time-varying LQR about pi_NN's
+        mean rollout on the model, which play the network's own actions along it. All are swept in the original
+        coordinates in ONE batched call; then, lowest imitation loss first, the first that verifies wins, up to
+        ``tracking_checks`` of the failing ones swept again in their own modal coordinates. Returns
+        (theta, candidate, stats) or None."""
+        cfg = self.cfg
+        if not cfg.tracking_r:
+            return None
+        X = self.pi_mean[:self.H]
+        Kt, bt, infos = tracking_anchors(self.model, X, self.pi_clipped(X), cfg.tracking_r, cfg.tracking_damping)
+        stats["tracking"] = len(infos)
+        if not infos:
+            return None
+        LS = self.imitation(Kt, bt)
+        ident = identity_coordinates(self.model.n_state)
+        pre = self._sweep(Kt, bt, ident, stop_at_violation=True)
+        found, checks = None, 0
+        for i in (int(i) for i in np.argsort(np.where(np.isfinite(LS), LS, np.inf), kind="stable")):
+            if float(pre.loss[i]) == 0.0:
+                found = (i, _take(pre, i), ident)
+                break
+            if checks >= cfg.tracking_checks or cfg.coordinates == "identity" or clock.over():
+                continue
+            sets, coords = self.sweep_own(Kt[i:i + 1], bt[i:i + 1], identity_sets=_take(pre, i))
+            checks += 1
+            log.debug("tracking candidate %s: box loss %.3g", anchor_label(infos[i]), float(sets.loss[0]))
+            if float(sets.loss[0]) == 0.0:
+                found = (i, sets, coords)
+                break
+        stats["tracking_checks"] = checks
+        if found is None:
+            log.info("tracking start: none of %d verified", len(infos))
+            return None
+        i, sets, coords = found
+        stats["start"] = stats["tracking_start"] = anchor_label(infos[i])
+        self.coords = coords
+        log.info("tracking start: %s (imitation %.4g)", stats["start"], LS[i])
+        return _pack(Kt[i], bt[i]), Candidate.of(Kt, bt, i, float(LS[i]), sets, coords, None, None), stats
+
+    def more_used(self, tracked: tuple, switched: tuple, stats: dict) -> tuple:
+        """Of a verified tracking start and a verified time-switched start, the one whose tube the shield would
+        let pi_NN use more (:meth:`model_share`; ties: the tracking start). L_S does not decide: a controller
+        that holds the state where pi_NN acts little imitates it "well" there (a symmetric initial box makes
+        the mean rollout of a drifting pi_NN stay at the centre, and the tracking controller with it)."""
+        share_t, share_s = self.model_share(tracked[1]), self.model_share(switched[1])
+        stats["tracking_share"], stats["switched_share"] = round(share_t, 4), round(share_s, 4)
+        log.info("tracking start: model share %.3f, time-switched start %.3f", share_t, share_s)
+        if share_s > share_t:
+            return switched
+        stats["start"] = stats["tracking_start"]
+        stats.pop("switch_time", None)
+        self.coords = tracked[1].coords
+        return tracked
 
     def switched_start(self, K_ls: np.ndarray, b_ls: np.ndarray, Ka: np.ndarray, ba: np.ndarray,
                        infos: list[dict], prefix: int, stats: dict, clock: "_Clock"):
@@ -955,7 +1023,7 @@ def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any,
     stop_reason = ""
     search_iters = cfg.max_iters + 1
     start_label = str(start_stats["start"])
-    if best is not None and (start_label == "least squares" or start_label.startswith("time-switched")) \
+    if best is not None and (start_label == "least squares" or start_label.startswith(("time-switched", "tracking"))) \
             and not cfg.refine_verified_ls:
         # theta_LS verified: L_D = 0 and theta_LS minimises the imitation error already; a random-search step
         # from it made L_S worse in every benchmark and training epoch measured (docs/shield.md). A verified
