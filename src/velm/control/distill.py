@@ -631,8 +631,13 @@ class _Problem:
             if float(sets.loss[0]) == 0.0:
                 self.coords = coords
                 LS = self.imitation(K, b)
-                return theta_ls, Candidate.of(K, b, 0, float(LS[0]), sets, coords, np.asarray(res.boxes)[0],
-                                              0.0), stats
+                fit = (theta_ls, Candidate.of(K, b, 0, float(LS[0]), sets, coords, np.asarray(res.boxes)[0],
+                                              0.0), stats)
+                tracked = self.tracking_start(stats, clock)
+                if tracked is None:
+                    stats["start"], self.coords = "least squares", coords
+                    return fit
+                return self.more_used(fit, "least squares", tracked, stats["start"], stats)
             prefix = self.safe_prefix(sets, coords)
             if not coords.identity:
                 prefix = max(prefix, self.safe_prefix(self._sweep(K, b, ident, stop_at_violation=True), ident))
@@ -663,7 +668,8 @@ class _Problem:
             found = self.switched_start(K[0], b[0], Ka[targets], ba[targets], [infos[a] for a in targets],
                                         prefix, stats, clock)
             if found is not None:
-                return found if tracked is None else self.more_used(tracked, found, stats)
+                return found if tracked is None else \
+                    self.more_used(tracked, stats["tracking_start"], found, stats["start"], stats)
         if tracked is not None:
             return tracked
         thetas = np.stack([_pack(k, bb) for k, bb in zip(Ka, ba)])
@@ -772,20 +778,21 @@ class _Problem:
         log.info("tracking start: %s (imitation %.4g)", stats["start"], LS[i])
         return _pack(Kt[i], bt[i]), Candidate.of(Kt, bt, i, float(LS[i]), sets, coords, None, None), stats
 
-    def more_used(self, tracked: tuple, switched: tuple, stats: dict) -> tuple:
-        """Of a verified tracking start and a verified time-switched start, the one whose tube the shield would
-        let pi_NN use more (:meth:`model_share`; ties: the tracking start). L_S does not decide: a controller
-        that holds the state where pi_NN acts little imitates it "well" there (a symmetric initial box makes
-        the mean rollout of a drifting pi_NN stay at the centre, and the tracking controller with it)."""
-        share_t, share_s = self.model_share(tracked[1]), self.model_share(switched[1])
-        stats["tracking_share"], stats["switched_share"] = round(share_t, 4), round(share_s, 4)
-        log.info("tracking start: model share %.3f, time-switched start %.3f", share_t, share_s)
-        if share_s > share_t:
-            return switched
-        stats["start"] = stats["tracking_start"]
-        stats.pop("switch_time", None)
-        self.coords = tracked[1].coords
-        return tracked
+    def more_used(self, first: tuple, first_label: str, second: tuple, second_label: str, stats: dict) -> tuple:
+        """Of two verified starts (theta, candidate, stats), the one whose tube the shield would let pi_NN use
+        more (:meth:`model_share`; ties: the first). L_S does not decide: a controller that holds the state
+        where pi_NN acts little imitates it "well" there (a symmetric initial box makes the mean rollout of a
+        drifting pi_NN stay at the centre, and the tracking controller with it), and theta_LS, fitted to
+        states spread around the network's path, can verify with a tube the network leaves."""
+        shares = (self.model_share(first[1]), self.model_share(second[1]))
+        stats["model_shares"] = f"{first_label}: {shares[0]:.3f}; {second_label}: {shares[1]:.3f}"
+        log.info("verified starts by model share: %s", stats["model_shares"])
+        win, label = (second, second_label) if shares[1] > shares[0] else (first, first_label)
+        stats["start"] = label
+        if not label.startswith("time-switched"):
+            stats.pop("switch_time", None)
+        self.coords = win[1].coords
+        return win
 
     def switched_start(self, K_ls: np.ndarray, b_ls: np.ndarray, Ka: np.ndarray, ba: np.ndarray,
                        infos: list[dict], prefix: int, stats: dict, clock: "_Clock"):
