@@ -29,8 +29,9 @@ def swing():
     def pi(S):
         return np.clip(hold(S) + 0.5, card.action_low, card.action_high)
 
-    wide = approximate_card(card, model, pi)
-    narrow = approximate_card(card, model, pi, widen=())
+    # the least-squares tube (no tracking start): a tube that follows the policy less is where widening matters
+    wide = approximate_card(card, model, pi, tracking_r=())
+    narrow = approximate_card(card, model, pi, widen=(), tracking_r=())
     assert wide.verified and narrow.verified
     return card, model, pi, wide, narrow
 
