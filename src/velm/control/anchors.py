@@ -22,7 +22,8 @@ import scipy.optimize
 from velm.control.lqr import dlqr, linearise
 from velm.errors import ConfigError
 
-__all__ = ["fixed_point", "lqr_anchors", "tracking_anchors", "constant_anchors", "blend", "time_switched", "switch_times", "anchor_label"]
+__all__ = ["fixed_point", "lqr_anchors", "trajectory_jacobians", "tracking_anchors", "constant_anchors", "blend",
+           "time_switched", "switch_times", "anchor_label"]
 
 log = logging.getLogger(__name__)
 

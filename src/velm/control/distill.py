@@ -610,7 +610,9 @@ class _Problem:
         and statistics (``stats["start"]`` names the start). In this order, the first that verifies wins:
 
         1. theta_LS alone (a well-trained pi_NN: the anchors cost nothing);
-        1b. tracking controllers (:meth:`tracking_start`): time-varying LQR about pi_NN's mean model rollout;
+        1b. tracking controllers (:meth:`tracking_start`): time-varying LQR about pi_NN's mean model rollout.
+           Where theta_LS verifies too, or (later) a time-switched start does, :meth:`more_used` picks between
+           the two by model share;
         2. time-switched controllers (:meth:`switched_start`): theta_LS for t < t_s, then an LQR anchor toward
            the network's end state on the model; the largest t_s that verifies wins (the most network-like);
         3. blends (1 - w) theta_LS + w theta_anchor (w = 1: the anchor itself), all evaluated in ONE flowpipe
@@ -1030,11 +1032,12 @@ def approximate(model, policy: Any, spec, init_box: Any, horizon: int, low: Any,
     stop_reason = ""
     search_iters = cfg.max_iters + 1
     start_label = str(start_stats["start"])
-    if best is not None and (start_label == "least squares" or start_label.startswith(("time-switched", "tracking"))) \
-            and not cfg.refine_verified_ls:
+    if best is not None and not cfg.refine_verified_ls \
+            and (start_label == "least squares" or start_label.startswith(("time-switched", "tracking"))):
         # theta_LS verified: L_D = 0 and theta_LS minimises the imitation error already; a random-search step
         # from it made L_S worse in every benchmark and training epoch measured (docs/shield.md). A verified
-        # time-switched start is theta_LS up to t_s and was already moved to the latest switch that verifies.
+        # time-switched start is theta_LS up to t_s and was already moved to the latest switch that verifies; a
+        # verified tracking start plays pi_NN's own actions along its mean rollout.
         search_iters = 0
         stop_reason = f"{start_label.split(' t_s')[0]} start verified"
         last_safety = 0.0

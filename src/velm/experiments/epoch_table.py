@@ -15,7 +15,8 @@ from velm.train.records import Verification
 __all__ = ["START_KINDS", "start_kind", "verification_rows", "verification_lines", "goal_lines"]
 
 #: the kinds of start a ``start`` label begins with (docs/shield.md), in the order the table lists them
-START_KINDS = ("least squares", "tracking", "time-switched", "blend", "anchor", "earlier controller", "search", "earlier tube")
+START_KINDS = ("least squares", "tracking", "time-switched", "blend", "anchor", "earlier controller", "search",
+               "earlier tube")
 
 
 def start_kind(label: str) -> str:
