@@ -52,6 +52,10 @@ def test_time_switched_start_verifies_where_the_fit_alone_fails(pendulum, switch
     res = switched
     assert res.verified, res.reason
     assert res.start.startswith("time-switched"), res.start
+    # a tracking start verifies too (the mean rollout of the drifting policy stays at the centre of the
+    # symmetric initial box), and loses by model share: the shield would let the policy play less in its tube
+    shares = res.start_stats["model_shares"]
+    assert shares.startswith("tracking LQR") and "; time-switched" in shares, shares
     t_s = res.start_stats["switch_time"]
     assert 1 < t_s < card.horizon
     # the controller IS the fit before the switch, and one constant LQR gain from it on

@@ -113,6 +113,28 @@ def test_a_tracking_tube_keeps_lemma_1(road, adversary):
     assert st.model_outside == 0 and st.unproven_fallbacks == 0 and st.interventions > 0
 
 
+def test_a_verified_fit_and_a_verified_tracking_start_are_compared_by_model_share():
+    """cartpole_swing from its point X_0 with a pushed heuristic: the fit verifies and so does a tracking
+    start; the one a shield would let the policy use more is kept (here the tracking start), and without
+    tracking starts the fit is."""
+    from velm.bench.shield import heuristic_policy
+
+    card = vb.card("cartpole_swing")
+    model = card.true_model(eps=1e-8)
+    hold = heuristic_policy(card, model)
+
+    def pushed(S):
+        return np.clip(hold(S) + 0.5, card.action_low, card.action_high)
+
+    res = approximate_card(card, model, pushed, widen=())
+    assert res.verified and res.start.startswith("tracking LQR"), res.start
+    fit_part, tracking_part = res.start_stats["model_shares"].split("; ")
+    assert fit_part.startswith("least squares: ") and tracking_part.startswith("tracking LQR")
+    assert float(tracking_part.rsplit(": ", 1)[1]) > float(fit_part.rsplit(": ", 1)[1])
+    plain = approximate_card(card, model, pushed, widen=(), tracking_r=())
+    assert plain.verified and plain.start == "least squares"
+
+
 def test_tracking_config_is_validated():
     with pytest.raises(ConfigError, match="tracking_r"):
         DistillConfig(tracking_r=(-1.0,))
