@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from train_faults_tools import killed_at_episode
 
@@ -359,3 +360,62 @@ def test_training_ends_with_the_networks_of_its_best_evaluation(monkeypatch, kee
     assert not all(torch.equal(seen[1][k], seen[-1][k]) for k in final)   # training did change them
     kept = [kw for name, kw in events if name == "sac_best_kept"]
     assert kept == ([{"epoch": 1, "steps": 100, "best": -3.0, "trained": 250}] if keep_best else [])
+
+
+def test_an_unsafe_network_is_trained_again_and_the_safer_one_kept(monkeypatch):
+    """Scripted unsafe shares: 0.5 after the epoch's training, 0.7 after the first retraining (worse: the
+    networks before it are put back), 0.2 after the second (kept); then the budget of 2 is spent."""
+    from types import SimpleNamespace
+
+    import torch
+
+    from velm.train import agent as agent_mod
+
+    cfg = apply_overrides(preset("pendulum"), {"unsafe_retrain": 2})
+    policy = torch.nn.Linear(2, 1)
+    events, weights = [], iter([1.0, 2.0])
+    ctx = SimpleNamespace(cfg=cfg, state=SimpleNamespace(epoch=1), agent=SimpleNamespace(policy=policy),
+                          rd=SimpleNamespace(event=lambda name, **kw: events.append((name, kw))))
+    shares = iter([0.5, 0.7, 0.2])
+    monkeypatch.setattr(agent_mod, "unsafe_share_on_model", lambda ctx, model, seed: next(shares))
+    trained_with = []
+
+    def fake_training(ctx, model, steps):
+        trained_with.append(steps)
+        w = next(weights)
+        with torch.no_grad():
+            ctx.agent.policy.weight.fill_(w)
+        return 1.5
+
+    monkeypatch.setattr(agent_mod, "train_on_model", fake_training)
+    before = policy.weight.detach().clone()
+    seconds = agent_mod.train_while_unsafe(ctx, model=None, times=2)
+    assert seconds == 3.0 and trained_with == [cfg.sac.steps_per_epoch // 2] * 2
+    assert torch.all(policy.weight == 2.0)                 # the second retraining was safer: kept
+    assert not torch.all(before == 2.0)
+    names = [n for n, _ in events]
+    assert names == ["network_unsafe_on_model", "network_safer_before", "network_unsafe_on_model"]
+    # a safe network is not trained again
+    shares = iter([0.0])
+    assert agent_mod.train_while_unsafe(ctx, model=None, times=2) == 0.0 and len(trained_with) == 2
+
+
+def test_the_unsafe_share_counts_rollouts_that_leave_the_safe_set():
+    from types import SimpleNamespace
+
+    from velm.benchmarks import card
+    from velm.train import agent as agent_mod
+
+    c = card("pendulum")
+    cfg = preset("pendulum")
+    model = c.true_model(eps=0.0)
+    ctx = SimpleNamespace(cfg=cfg, card=c, model_reward=None)
+
+    def const(u):
+        return SimpleNamespace(predict=lambda S, deterministic: (np.full((len(S), 1), u), None))
+
+    ctx.agent = const(0.0)       # upright from a small initial box, no push: falls late, if at all
+    hold = agent_mod.unsafe_share_on_model(ctx, model, seed=3)
+    ctx.agent = const(1.0)       # full push one way: leaves |theta| <= 0.4
+    push = agent_mod.unsafe_share_on_model(ctx, model, seed=3)
+    assert push == 1.0 and hold < push

@@ -17,7 +17,7 @@ from velm.errors import ConfigError
 from velm.train.config import SAC_BACKENDS
 
 __all__ = ["EarlyStopping", "sac_class", "sac_kwargs", "new_sac", "load_sac", "sac_bytes", "AGENT_FILES",
-           "model_env", "train_on_model", "feed_replay"]
+           "model_env", "train_on_model", "unsafe_share_on_model", "train_while_unsafe", "feed_replay"]
 
 _AGENT_FILE = "checkpoint/sac.zip"
 _REPLAY_FILE = "checkpoint/replay.pkl"
@@ -189,6 +189,45 @@ def train_on_model(ctx, model: Any, steps: int) -> float:
         _put_back(ctx.agent, s.backend, best_networks)
         ctx.rd.event("sac_best_kept", epoch=epoch, steps=best_steps, best=stopper.best, trained=done)
     return time.perf_counter() - t0
+
+
+#: deterministic model rollouts that decide whether the network is unsafe on the model
+UNSAFE_ROLLOUTS = 20
+
+
+def unsafe_share_on_model(ctx, model: Any, seed: int) -> float:
+    """The share of :data:`UNSAFE_ROLLOUTS` deterministic rollouts of ``ctx.agent`` on the learned model
+    (initial states from the card's initial set, noise inside +-eps) with a step outside the safety formula
+    (a non-finite state counts as unsafe)."""
+    env = model_env(ctx, model, 1, seed)
+    out = env.rollout(lambda S, t: ctx.agent.predict(S, deterministic=True)[0], n=UNSAFE_ROLLOUTS,
+                      rng=np.random.default_rng(seed))
+    return float(np.mean(out["costs"].max(axis=0) > 0.0))
+
+
+def train_while_unsafe(ctx, model: Any, times: int) -> float:
+    """While ``ctx.agent``'s deterministic model rollouts leave the safe set, train it again on the model
+    (half an epoch's steps, :func:`train_on_model`) at most ``times`` times; the networks with the smaller
+    unsafe share are kept (ties: the newer). Events ``network_unsafe_on_model`` per check that found it
+    unsafe. Returns the seconds spent training."""
+    s, epoch = ctx.cfg.sac, ctx.state.epoch
+    seconds = 0.0
+    seed = 104_729 + ctx.cfg.seed + 7919 * epoch
+    share = unsafe_share_on_model(ctx, model, seed)
+    for attempt in range(times):
+        if share == 0.0:
+            break
+        ctx.rd.event("network_unsafe_on_model", epoch=epoch, attempt=attempt + 1, unsafe_share=share)
+        before = _networks(ctx.agent, s.backend)
+        seconds += train_on_model(ctx, model, max(s.steps_per_epoch // 2, 1))
+        after = unsafe_share_on_model(ctx, model, seed)
+        if after > share:
+            _put_back(ctx.agent, s.backend, before)
+            ctx.rd.event("network_safer_before", epoch=epoch, attempt=attempt + 1, unsafe_share=share,
+                         retrained_share=after)
+        else:
+            share = after
+    return seconds
 
 
 def feed_replay(ctx, tr: Transitions) -> None:

@@ -112,6 +112,9 @@ class TrainConfig:
     feed_real_to_sac: bool = False       #: also add real transitions to SAC's replay buffer
     stochastic_exploration: bool = False  #: shielded episodes propose samples of SAC's stochastic policy
     verify_retries: int = 2              #: per epoch: after a failed verification, train more and retry
+    #: per epoch: while the network's deterministic model rollouts leave the safe set, train this many more
+    #: times at most (half an epoch's steps each), keeping the network with the smaller unsafe share
+    unsafe_retrain: int = 2
     max_order: int = 5                   #: a failed verification raises the Taylor order by one, up to this
     sac: SACConfig = field(default_factory=SACConfig)
     distill: DistillConfig = field(default_factory=DistillConfig)
@@ -143,8 +146,9 @@ class TrainConfig:
             raise ConfigError(
                 f"real_episodes ({self.real_episodes}) must be at least random_episodes ({self.random_episodes})"
             )
-        if self.episodes_per_epoch < 1 or self.max_epochs < 1 or self.verify_retries < 0:
-            raise ConfigError("episodes_per_epoch and max_epochs must be positive, verify_retries >= 0")
+        if self.episodes_per_epoch < 1 or self.max_epochs < 1 or self.verify_retries < 0 or self.unsafe_retrain < 0:
+            raise ConfigError("episodes_per_epoch and max_epochs must be positive, verify_retries and "
+                              "unsafe_retrain >= 0")
         order = self.distill.reach.order
         if not order <= self.max_order <= MAX_ORDER:
             raise ConfigError(f"need distill.reach.order <= max_order <= {MAX_ORDER}, got distill.reach.order="
