@@ -6,8 +6,6 @@ proposals near the controller's that a tube from X_0 alone rejects."""
 import numpy as np
 import pytest
 
-import velm.benchmarks as vb
-from velm.bench.shield import heuristic_policy
 from velm.control import approximate_card
 from velm.control.distill import DistillConfig
 from velm.control.inductive import check_inductive
@@ -15,20 +13,14 @@ from velm.errors import ConfigError
 from velm.shield import Shield
 
 from lemma1_tools import noisy_model_step
+from policy_tools import pushed_swing
 
 
 @pytest.fixture(scope="module")
 def swing():
-    """cartpole_swing: X_0 is the point 0; the true model with eps = 1e-8 (the size of its learned models'
-    eps); a heuristic policy plus a constant push of 0.5 N, so that the rollouts move (the spread B_0 is
-    widened by is that of the rollouts)."""
-    card = vb.card("cartpole_swing")
-    model = card.true_model(eps=1e-8)
-    hold = heuristic_policy(card, model)
-
-    def pi(S):
-        return np.clip(hold(S) + 0.5, card.action_low, card.action_high)
-
+    """cartpole_swing with a pushed heuristic (``policy_tools.pushed_swing``): its rollouts from the point X_0
+    move, and the spread B_0 is widened by is that of the rollouts."""
+    card, model, pi = pushed_swing()
     # the least-squares tube (no tracking start): a tube that follows the policy less is where widening matters
     wide = approximate_card(card, model, pi, tracking_r=())
     narrow = approximate_card(card, model, pi, widen=(), tracking_r=())

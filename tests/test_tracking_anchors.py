@@ -4,12 +4,13 @@
 import numpy as np
 import pytest
 from lemma1_tools import noisy_model_step
+from policy_tools import pushed_swing
 
 import velm.benchmarks as vb
 from velm.bench.shield import adversarial_policy
 from velm.control import DistillConfig, approximate_card
-from velm.control.anchors import tracking_anchors, trajectory_jacobians
-from velm.control.lqr import linearise
+from velm.control.anchors import tracking_anchors
+from velm.control.lqr import linearise, trajectory_jacobians
 from velm.control.policy import rollout
 from velm.errors import ConfigError
 from velm.shield import Shield
@@ -117,15 +118,7 @@ def test_a_verified_fit_and_a_verified_tracking_start_are_compared_by_model_shar
     """cartpole_swing from its point X_0 with a pushed heuristic: the fit verifies and so does a tracking
     start; the one a shield would let the policy use more is kept (here the tracking start), and without
     tracking starts the fit is."""
-    from velm.bench.shield import heuristic_policy
-
-    card = vb.card("cartpole_swing")
-    model = card.true_model(eps=1e-8)
-    hold = heuristic_policy(card, model)
-
-    def pushed(S):
-        return np.clip(hold(S) + 0.5, card.action_low, card.action_high)
-
+    card, model, pushed = pushed_swing()
     res = approximate_card(card, model, pushed, widen=())
     assert res.verified and res.start.startswith("tracking LQR"), res.start
     fit_part, tracking_part = res.start_stats["model_shares"].split("; ")

@@ -19,11 +19,11 @@ from typing import Any, Sequence
 import numpy as np
 import scipy.optimize
 
-from velm.control.lqr import dlqr, linearise
+from velm.control.lqr import dlqr, linearise, trajectory_jacobians
 from velm.errors import ConfigError
 
-__all__ = ["fixed_point", "lqr_anchors", "trajectory_jacobians", "tracking_anchors", "constant_anchors", "blend",
-           "time_switched", "switch_times", "anchor_label"]
+__all__ = ["fixed_point", "lqr_anchors", "tracking_anchors", "constant_anchors", "blend", "time_switched",
+           "switch_times", "anchor_label"]
 
 log = logging.getLogger(__name__)
 
@@ -120,34 +120,14 @@ def lqr_anchors(model: Any, points: Sequence[np.ndarray], low: np.ndarray, high:
     return np.stack(Ks), np.stack(bs), infos
 
 
-def trajectory_jacobians(model: Any, states: np.ndarray, actions: np.ndarray, step: float = 1e-6
-                         ) -> tuple[np.ndarray, np.ndarray]:
-    """A_t = df/ds and B_t = df/da at (states[t], actions[t]) for all t at once, by central differences of
-    ``model.predict`` (relative step ``step``). Returns (T, n, n) and (T, n, m); nothing here needs to be exact,
-    the controllers built from them are verified by the caller."""
-    S, U = np.asarray(states, float), np.asarray(actions, float)
-    T, n = S.shape
-    A, B = np.empty((T, n, n)), np.empty((T, n, U.shape[1]))
-    for wrt_state, block, X in ((True, A, S), (False, B, U)):
-        for i in range(X.shape[1]):
-            h = step * np.maximum(1.0, np.abs(X[:, i]))
-            up, down = X.copy(), X.copy()
-            up[:, i] += h
-            down[:, i] -= h
-            with np.errstate(all="ignore"):
-                diff = (model.predict(up, U) - model.predict(down, U)) if wrt_state else \
-                    (model.predict(S, up) - model.predict(S, down))
-            block[:, :, i] = diff / (2.0 * h[:, None])
-    return A, B
-
-
 def tracking_anchors(model: Any, states: np.ndarray, actions: np.ndarray, weights: Sequence[float],
                      damping: Sequence[float] = (1.0,)) -> tuple[np.ndarray, np.ndarray, list[dict]]:
     """Time-varying LQR controllers that track a nominal trajectory: a_t = u_t + G_t (s - x_t).
 
     ``states`` (H, n) and ``actions`` (H, m): pi_NN's mean rollout on the model and its (clipped) actions
     there, so along that rollout the controller plays the network's own actions. G_t = -K_t from the
-    backward Riccati recursion of the linearisations (A_t, B_t) along it (:func:`trajectory_jacobians`), with
+    backward Riccati recursion of the linearisations (A_t, B_t) along it
+    (:func:`velm.control.lqr.trajectory_jacobians`), with
     Q = diag(q), q = rho on the actuated states and 1 elsewhere (as in :func:`lqr_anchors`), R = r I, and
     P_H = Q. Returns K (P, H, m, n), b (P, H, m) in the TimeVaryingLinear convention and one info dict per
     anchor (``tracking``: True, ``source``: -2). A recursion that is not finite gives no anchor."""

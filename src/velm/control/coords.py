@@ -22,6 +22,7 @@ from numba import njit
 
 from velm.expr import symbol
 from velm.rounding import ETA_FLOOR, enclose_rational, gamma, next_down, next_up, up_factor
+from velm.control.lqr import trajectory_jacobians
 from velm.reach.compiled import ExactJacobian
 
 __all__ = ["Coordinates", "identity_coordinates", "modal_coordinates", "interval_matvec", "interval_matvec_point",
@@ -294,7 +295,7 @@ def closed_loop_matrix(model, K: np.ndarray, b: np.ndarray, s0: np.ndarray, low:
                        high: np.ndarray, h: float = 1e-6) -> np.ndarray:
     """Average over the nominal trajectory from s0 of d f(s, clip(K_t s + b_t)) / ds (finite differences;
     only chooses coordinates, soundness does not depend on it)."""
-    n, m = model.n_state, model.n_action
+    n = model.n_state
     H = K.shape[0]
     S = np.empty((H, n))
     s = np.asarray(s0, dtype=float)
@@ -303,12 +304,7 @@ def closed_loop_matrix(model, K: np.ndarray, b: np.ndarray, s0: np.ndarray, low:
         s = model.predict(s, np.clip(K[t] @ s + b[t], low, high))
     U = np.clip(np.einsum("hmn,hn->hm", K, S) + b, low, high)
     free = (U > low) & (U < high)
-    E = np.eye(n) * h
-    A = (model.predict(S[:, None] + E[None], U[:, None]) - model.predict(S[:, None] - E[None], U[:, None])) / (2 * h)
-    Em = np.eye(m) * h
-    B = (model.predict(S[:, None], U[:, None] + Em[None]) - model.predict(S[:, None], U[:, None] - Em[None])) / (2 * h)
-    A = np.transpose(A, (0, 2, 1))  # (H, n, n): column j = derivative along s_j
-    B = np.transpose(B, (0, 2, 1))  # (H, n, m)
+    A, B = trajectory_jacobians(model, S, U, h)      # (H, n, n), (H, n, m)
     Acl = A + np.einsum("hnm,hmk->hnk", B * free[:, None, :], K)
     out = Acl.mean(axis=0)
     return out if np.all(np.isfinite(out)) else np.eye(n)

@@ -83,9 +83,9 @@ def inductive_sweep(model, K: np.ndarray, b: np.ndarray, low: np.ndarray, high: 
     With ``coords`` (z = T s) the boxes live in z: ``boxes`` are z-boxes, the model is the z-model and the gains
     are K T^-1; the formula is checked on the s-space enclosures of the z-boxes. With ``in_coords`` the gains
     and ``init_box`` are given in z already (a sweep continued from a z-box, :func:`extend_tube`). The loss of
-    controller p is max over steps 1..H of the sound box loss (inf if a one-step image could not be computed: divergence or a
-    possibly vanishing denominator). With ``stop_at_violation`` a controller's sweep ends at the first box with
-    a positive loss, whose loss is then reported (a cheaper yes/no check; ``ok`` is False for it).
+    controller p is max over steps 1..H of the sound box loss (inf if a one-step image could not be computed:
+    divergence or a possibly vanishing denominator). With ``stop_at_violation`` a controller's sweep ends at the
+    first box with a positive loss, whose loss is then reported (a cheaper yes/no check; ``ok`` is False for it).
     """
     reach_batch = _reach_batch()
     options = dict(options or {})

@@ -11,7 +11,7 @@ import sympy
 from velm.control.linear import TimeVaryingLinear
 from velm.errors import ConfigError
 
-__all__ = ["dlqr", "linearise", "lqr_controller"]
+__all__ = ["dlqr", "linearise", "trajectory_jacobians", "lqr_controller"]
 
 
 def dlqr(A: Any, B: Any, Q: Any, R: Any) -> np.ndarray:
@@ -36,6 +36,20 @@ def linearise(model: Any, x_eq: Any, u_eq: Any) -> tuple[np.ndarray, np.ndarray,
     Jn = np.array(J.subs(subs).evalf(), dtype=float)
     f0 = np.array(F.subs(subs).evalf(), dtype=float).ravel()
     return Jn[:, :n], Jn[:, n:], f0
+
+
+def trajectory_jacobians(model: Any, states: Any, actions: Any, h: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+    """A_t = df/ds (T, n, n) and B_t = df/da (T, n, m) at (states[t], actions[t]) for all t at once, by central
+    differences of ``model.predict`` with step ``h``; not sound, for choosing gains and coordinates only (what
+    they give is verified by the caller). Non-finite entries are left to the caller."""
+    S, U = np.asarray(states, dtype=float), np.asarray(actions, dtype=float)
+    n, m = S.shape[-1], U.shape[-1]
+    E, Em = np.eye(n) * h, np.eye(m) * h
+    S1, U1 = S[:, None], U[:, None]
+    with np.errstate(all="ignore"):
+        A = (model.predict(S1 + E[None], U1) - model.predict(S1 - E[None], U1)) / (2 * h)
+        B = (model.predict(S1, U1 + Em[None]) - model.predict(S1, U1 - Em[None])) / (2 * h)
+    return np.transpose(A, (0, 2, 1)), np.transpose(B, (0, 2, 1))   # column j: the derivative along s_j / a_j
 
 
 def lqr_controller(
