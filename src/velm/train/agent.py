@@ -17,7 +17,7 @@ from velm.errors import ConfigError
 from velm.train.config import SAC_BACKENDS
 
 __all__ = ["EarlyStopping", "sac_class", "sac_kwargs", "new_sac", "load_sac", "sac_bytes", "AGENT_FILES",
-           "model_env", "train_on_model", "unsafe_share_on_model", "train_while_unsafe", "feed_replay"]
+           "model_env", "train_on_model", "return_on_model", "unsafe_share_on_model", "polish", "train_while_unsafe", "feed_replay"]
 
 _AGENT_FILE = "checkpoint/sac.zip"
 _REPLAY_FILE = "checkpoint/replay.pkl"
@@ -195,14 +195,30 @@ def train_on_model(ctx, model: Any, steps: int) -> float:
 UNSAFE_ROLLOUTS = 20
 
 
-def unsafe_share_on_model(ctx, model: Any, seed: int) -> float:
-    """The share of :data:`UNSAFE_ROLLOUTS` deterministic rollouts of ``ctx.agent`` on the learned model
-    (initial states from the card's initial set, noise inside +-eps) with a step outside the safety formula
-    (a non-finite state counts as unsafe)."""
+def return_on_model(ctx, model: Any, seed: int) -> tuple[float, float]:
+    """The mean return of :data:`UNSAFE_ROLLOUTS` deterministic rollouts of ``ctx.agent`` on the learned model
+    (initial states from the card's initial set, noise inside +-eps) and the share of them with a step outside
+    the safety formula (a non-finite state counts as unsafe)."""
     env = model_env(ctx, model, 1, seed)
     out = env.rollout(lambda S, t: ctx.agent.predict(S, deterministic=True)[0], n=UNSAFE_ROLLOUTS,
                       rng=np.random.default_rng(seed))
-    return float(np.mean(out["costs"].max(axis=0) > 0.0))
+    return float(out["rewards"].sum(axis=0).mean()), float(np.mean(out["costs"].max(axis=0) > 0.0))
+
+
+def unsafe_share_on_model(ctx, model: Any, seed: int) -> float:
+    """The unsafe share of :func:`return_on_model`."""
+    return return_on_model(ctx, model, seed)[1]
+
+
+def polish(ctx, model: Any) -> float:
+    """Polish ``ctx.agent``'s actor by gradients through ``model`` (:mod:`velm.train.polish`, ``cfg.polish``);
+    kept only when its model return rises and its unsafe share does not. Returns the seconds spent."""
+    from velm.train.polish import polish_on_model
+
+    t0 = time.perf_counter()
+    seed = 104_729 + ctx.cfg.seed + 7919 * ctx.state.epoch
+    polish_on_model(ctx, model, ctx.cfg.polish, lambda: return_on_model(ctx, model, seed))
+    return time.perf_counter() - t0
 
 
 def train_while_unsafe(ctx, model: Any, times: int) -> float:

@@ -16,6 +16,7 @@ from velm.reach.options import MAX_ORDER
 from velm.shield.config import ShieldConfig
 from velm.spice.config import SpiceConfig
 from velm.train import methods
+from velm.train.polish import PolishConfig
 
 __all__ = ["SACConfig", "CardOverrides", "TrainConfig", "preset", "apply_overrides", "resolve_run_card", "PRESETS"]
 
@@ -117,6 +118,8 @@ class TrainConfig:
     unsafe_retrain: int = 2
     max_order: int = 5                   #: a failed verification raises the Taylor order by one, up to this
     sac: SACConfig = field(default_factory=SACConfig)
+    #: gradient polish of SAC's actor through the learned model after each epoch's training (sac.backend=sb3)
+    polish: PolishConfig = field(default_factory=PolishConfig)
     distill: DistillConfig = field(default_factory=DistillConfig)
     model: LearnConfig = field(default_factory=LearnConfig)
     card: CardOverrides = field(default_factory=CardOverrides)

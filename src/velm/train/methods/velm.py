@@ -34,7 +34,7 @@ from velm.benchmarks import Transitions
 from velm.errors import VerificationFailed
 from velm.reach.options import ReachOptions
 from velm.shield.shield import ShieldStats
-from velm.train.agent import feed_replay, load_sac, model_env, train_on_model, train_while_unsafe
+from velm.train.agent import feed_replay, load_sac, model_env, polish, train_on_model, train_while_unsafe
 from velm.train.episodes import random_episodes, run_episode
 from velm.train.methods.base import Method
 from velm.train.records import Verification
@@ -118,6 +118,7 @@ class Velm(Method):
         ctx.progress({"kind": "phase", "epoch": epoch, "phase": "network"})
         network_s = train_on_model(ctx, self.model, cfg.sac.steps_per_epoch)
         network_s += train_while_unsafe(ctx, self.model, cfg.unsafe_retrain)
+        network_s += polish(ctx, self.model)
         # 3. shield: distil and verify, retrying with more training and a higher order
         shield_s, attempts, order = 0.0, 0, st.order
         while True:
