@@ -4,6 +4,10 @@
 # improvement (their model returns are noisy early on). The quick preset's 20 000 SB3 steps leave
 # those networks unsafe on the model (docs/training.md, "Policy training speed"); the other seven benchmarks
 # keep the quick preset. The sac baseline of the three uses the same SAC. The grid behind docs/results.md.
+# The model-gradient polish (polish.*, docs/training.md) is on with its defaults, except: off on acc and lalo,
+# where the polished network goes where no verified tube follows it (the shield then replaces it on half of
+# the steps and more), and with less action headroom on obstacle, whose verified start there is time-switched
+# (no tracking controller needs the room) and whose best path is bang-bang.
 name: quick_all_sbx
 benchmarks: [cartpole, cartpole_move, cartpole_swing, pendulum, acc, obstacle, obstacle_mid, road_2d, car_racing, lalo]
 seeds: [0, 1, 2]
@@ -14,5 +18,8 @@ retries: 1
 per_benchmark:
   cartpole: &sbx {sac.backend: sbx, sac.use_sde: false, sac.n_envs: 16, sac.gradient_steps: 4,
                   sac.learning_rate: 3.0e-4, sac.steps_per_epoch: 80000, sac.eval_every: 8000, sac.patience: 4}
+  acc: {polish.iterations: 0}
+  lalo: {polish.iterations: 0}
+  obstacle: {polish.headroom: 0.05}
   cartpole_move: *sbx
   cartpole_swing: *sbx

@@ -33,13 +33,17 @@ log = logging.getLogger(__name__)
 class PolishConfig:
     """Settings of the model-gradient polish (``polish.*``); ``iterations=0`` turns it off."""
 
-    iterations: int = 60               #: gradient steps per epoch (0: off)
+    iterations: int = 120              #: gradient steps per epoch (0: off)
     learning_rate: float = 1e-3        #: Adam's step size on the actor's layers
     batch: int = 32                    #: model rollouts per gradient step
     safety_weight: float = 300.0       #: weight of the safety loss L(s, φ) per step in the objective
     #: the safety loss is taken with every atom g tightened to g + margin, so that the gradient keeps the
     #: rollouts this far (in g's units) inside the safe set rather than on its boundary
-    margin: float = 0.1
+    margin: float = 0.3
+    #: the objective also pays safety_weight per unit by which an action leaves the middle (1 - headroom) of
+    #: the action box (in the box's half-widths): a network that saturates leaves a controller that tracks it
+    #: no room to correct (0: no such term)
+    headroom: float = 0.2
     eval_every: int = 20               #: gradient steps between evaluations on the numpy model environment
     max_grad_norm: float = 1.0         #: gradients are clipped to this norm
 
@@ -52,6 +56,8 @@ class PolishConfig:
         for k in ("safety_weight", "margin"):
             if not getattr(self, k) >= 0:
                 raise ConfigError(f"polish.{k} must be >= 0, got {getattr(self, k)}")
+        if not 0.0 <= self.headroom < 1.0:
+            raise ConfigError(f"polish.headroom must be in [0, 1), got {self.headroom}")
 
 
 class TorchModel:
@@ -134,20 +140,25 @@ def _cols(X) -> list:
     return [X[:, i] for i in range(X.shape[1])]
 
 
-def _deterministic_action(actor: Any, S, tm: TorchModel):
-    """SB3's deterministic SAC action for states ``S``: tanh of the actor's mean, scaled to the action box
-    (what ``agent.predict(s, deterministic=True)`` returns)."""
+def _squashed_action(actor: Any, S):
+    """SB3's deterministic SAC action for states ``S`` in [-1, 1]: tanh of the actor's mean."""
     import torch
 
     mean, _, _ = actor.get_action_dist_params(S.to(torch.float32))
-    a = torch.tanh(mean).to(S.dtype)
-    return tm.a_low + 0.5 * (a + 1.0) * (tm.a_high - tm.a_low)
+    return torch.tanh(mean).to(S.dtype)
+
+
+def _deterministic_action(actor: Any, S, tm: TorchModel):
+    """SB3's deterministic SAC action for states ``S``, scaled to the action box (what
+    ``agent.predict(s, deterministic=True)`` returns)."""
+    return tm.a_low + 0.5 * (_squashed_action(actor, S) + 1.0) * (tm.a_high - tm.a_low)
 
 
 def rollout_objective(actor: Any, tm: TorchModel, S0, noise, horizon: int, safety_weight: float,
-                      margin: float = 0.0):
-    """Mean over the batch of Σ_t r_t − safety_weight · Σ_t L_margin(s_{t+1}, φ) (a differentiable torch
-    scalar) and the mean return Σ_t r_t alone; ``noise``: (H, B, n) or None."""
+                      margin: float = 0.0, headroom: float = 0.0):
+    """Mean over the batch of Σ_t r_t − safety_weight · Σ_t (L_margin(s_{t+1}, φ) + Σ_j relu(|a_j| − (1 −
+    headroom))) with a_j the squashed action in [-1, 1] (a differentiable torch scalar), and the mean return
+    Σ_t r_t alone; ``noise``: (H, B, n) or None."""
     import torch
 
     S = S0
@@ -155,12 +166,15 @@ def rollout_objective(actor: Any, tm: TorchModel, S0, noise, horizon: int, safet
     ret = torch.zeros(S0.shape[0], dtype=S0.dtype)
     penalty = torch.zeros(S0.shape[0], dtype=S0.dtype)
     for t in range(horizon):
-        A = _deterministic_action(actor, S, tm)
+        a = _squashed_action(actor, S)
+        A = tm.a_low + 0.5 * (a + 1.0) * (tm.a_high - tm.a_low)
         S2 = tm.step(S, A, None if noise is None else noise[t])
         cost = (tm.safety_loss(S2) > 0).to(S0.dtype).detach()
         flags = tm.update_flags(flags, S2)
         ret = ret + tm.reward(S2, S, A, cost, flags)
         penalty = penalty + (tm.safety_loss(S2, margin) if margin else tm.safety_loss(S2))
+        if headroom:
+            penalty = penalty + torch.relu(a.abs() - (1.0 - headroom)).sum(dim=1)
         S = S2
     return (ret - safety_weight * penalty).mean(), ret.mean()
 
@@ -201,7 +215,8 @@ def polish_on_model(ctx: Any, model: Any, config: PolishConfig, evaluate: Callab
     for it in range(1, config.iterations + 1):
         S0 = torch.as_tensor(rng.uniform(card.init_low, card.init_high, (B, tm.n)), dtype=torch.float64)
         noise = torch.as_tensor(rng.uniform(-eps, eps, (H, B, tm.n)), dtype=torch.float64)
-        objective, _ = rollout_objective(actor, tm, S0, noise, H, config.safety_weight, config.margin)
+        objective, _ = rollout_objective(actor, tm, S0, noise, H, config.safety_weight, config.margin,
+                                         config.headroom)
         opt.zero_grad()
         norm = None
         if torch.isfinite(objective):
