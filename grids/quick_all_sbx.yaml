@@ -5,9 +5,10 @@
 # those networks unsafe on the model (docs/training.md, "Policy training speed"); the other seven benchmarks
 # keep the quick preset. The sac baseline of the three uses the same SAC. The grid behind docs/results.md.
 # The model-gradient polish (polish.*, docs/training.md) is on with its defaults, except: off on acc and lalo,
-# where the polished network goes where no verified tube follows it (the shield then replaces it on half of
-# the steps and more), and with less action headroom on obstacle, whose verified start there is time-switched
-# (no tracking controller needs the room) and whose best path is bang-bang.
+# where the polished network goes where no verified tube follows it (the shield then replaced it on 45 % and
+# 66 % of the steps), and on obstacle with margin 0.1 and no action headroom: its verified starts there are
+# time-switched (no tracking controller needs the room) and its best path is bang-bang (with margin 0.3 and
+# headroom 0.05 its rate was 0.170 and its return -704, with these settings 0.143 and -632; docs/results.md).
 name: quick_all_sbx
 benchmarks: [cartpole, cartpole_move, cartpole_swing, pendulum, acc, obstacle, obstacle_mid, road_2d, car_racing, lalo]
 seeds: [0, 1, 2]
@@ -20,6 +21,6 @@ per_benchmark:
                   sac.learning_rate: 3.0e-4, sac.steps_per_epoch: 80000, sac.eval_every: 8000, sac.patience: 4}
   acc: {polish.iterations: 0}
   lalo: {polish.iterations: 0}
-  obstacle: {polish.headroom: 0.05}
+  obstacle: {polish.margin: 0.1, polish.headroom: 0.0}
   cartpole_move: *sbx
   cartpole_swing: *sbx

@@ -12,6 +12,7 @@ from velm.train import train
 
 TINY = {"card.horizon": 40, "real_episodes": 5, "max_epochs": 1, "episodes_per_epoch": 1, "verify_retries": 1,
         "sac.steps_per_epoch": 400, "sac.eval_every": 200, "sac.learning_starts": 100, "sac.eval_episodes": 1,
+        "polish.iterations": 20, "polish.eval_every": 10,
         "sac.batch_size": 64, "sac.net_arch": "32,32", "distill.max_iters": 15, "distill.max_seconds": 20,
         "distill.rollouts": 20}
 

@@ -22,10 +22,11 @@ from velm.errors import ConfigError, RunDirectoryError, VerificationFailed
 from velm.train import manifest, train
 
 # a tiny real run (as in test_train.py) with 100-step episodes: SAC is barely trained, so the shield intervenes
-# (and it is not trained again where it is unsafe on the model: these tests need an agent unsafe on its own)
+# (and it is neither trained again where it is unsafe on the model nor polished through the model: these tests
+# need an agent unsafe on its own)
 TINY = {
     "card.horizon": 100, "real_episodes": 7, "episodes_per_epoch": 3, "max_epochs": 3, "verify_retries": 1,
-    "unsafe_retrain": 0,
+    "unsafe_retrain": 0, "polish.iterations": 0,
     "sac.steps_per_epoch": 400, "sac.eval_every": 200, "sac.learning_starts": 100, "sac.eval_episodes": 1,
     "sac.batch_size": 64, "sac.net_arch": "32,32", "distill.max_iters": 15,
     "distill.rollouts": 20,

@@ -24,6 +24,7 @@ TINY = {
     "card.horizon": 40, "real_episodes": 6, "random_episodes": 4, "episodes_per_epoch": 2, "max_epochs": 1,
     "verify_retries": 0,
     "sac.steps_per_epoch": 300, "sac.eval_every": 150, "sac.learning_starts": 100, "sac.eval_episodes": 1,
+    "polish.iterations": 20, "polish.eval_every": 10,
     "sac.batch_size": 64, "sac.net_arch": "16,16", "distill.max_iters": 2,
     "distill.rollouts": 10,
 }

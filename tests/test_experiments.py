@@ -25,6 +25,7 @@ MICRO = {
     "overrides": {
         "card.horizon": 20, "real_episodes": 6, "episodes_per_epoch": 2, "max_epochs": 2, "verify_retries": 0,
         "sac.steps_per_epoch": 200, "sac.eval_every": 200, "sac.learning_starts": 50, "sac.eval_episodes": 1,
+        "polish.iterations": 20, "polish.eval_every": 10,
         "sac.batch_size": 32, "sac.net_arch": "16,16", "distill.max_iters": 8,
         "distill.rollouts": 10,
     },

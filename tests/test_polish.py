@@ -123,7 +123,7 @@ def test_a_step_that_overflows_is_undone_with_half_the_step_size(monkeypatch):
     ctx, events = _ctx(iterations=4, eval_every=4)
     model = ctx.card.true_model(eps=0.0)
     real = polish_mod.rollout_objective
-    calls = iter([True, False, False, True])
+    calls = iter([True, True, False, False, True])    # the first: the probe step before any update
 
     def flaky(*args, **kwargs):
         objective, ret = real(*args, **kwargs)
@@ -156,3 +156,37 @@ def test_polish_settings_are_checked_when_parsed(key, value):
 def test_polish_config_defaults_are_valid():
     PolishConfig()
     assert preset("obstacle").polish == PolishConfig()
+
+
+def test_every_function_of_the_expression_language_has_a_torch_form():
+    """A learned model may use any function of velm's expression language: its torch form agrees with numpy."""
+    from velm.expr import parse_arith
+    from velm.model import SymbolicModel
+
+    c = card("pendulum")
+    text = ("theta + 0.01*sin(omega) + 0.01*cos(theta) + 0.01*tan(theta) + 0.01*exp(-omega**2) "
+            "+ 0.01*log(2 + theta**2) + 0.01*sqrt(1 + omega**2) + 0.01*abs(u) + 0.01*tanh(omega) "
+            "+ 0.01*min(theta, omega) + 0.01*max(theta, u) + 0.01*where(theta < 0, 1, -1)")
+    f0 = parse_arith(text, ["theta", "omega", "u"])
+    model = SymbolicModel(("theta", "omega"), ("u",), [f0, c.true_model(eps=0.0).exprs[1]], eps=0.0)
+    tm = TorchModel(model, c)
+    rng = np.random.default_rng(0)
+    S, A = rng.uniform(-1, 1, (200, 2)), rng.uniform(-1, 1, (200, 1))
+    np.testing.assert_allclose(tm.step(torch.as_tensor(S), torch.as_tensor(A)).numpy(), model.predict(S, A),
+                               rtol=1e-12, atol=1e-12)
+
+
+def test_a_model_torch_cannot_evaluate_skips_the_polish_and_keeps_the_network(monkeypatch):
+    """A model whose torch form fails on its first step is reported (event ``polish`` with the reason), not
+    raised from inside the training loop, and SAC's network stays."""
+    ctx, events = _ctx(iterations=5)
+
+    class NoTorch(TorchModel):
+        def step(self, S, A, noise=None):
+            raise NameError("name 'lowergamma' is not defined")
+
+    monkeypatch.setattr(polish_mod, "TorchModel", NoTorch)
+    start = _weights(ctx.agent)
+    record = polish_on_model(ctx, ctx.card.true_model(eps=0.0), ctx.cfg.polish, lambda: pytest.fail("evaluated"))
+    assert "no torch form: NameError" in record["skipped"] and events[-1][0] == "polish"
+    assert all(torch.equal(_weights(ctx.agent)[k], start[k]) for k in start)

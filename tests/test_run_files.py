@@ -18,6 +18,7 @@ from velm.train.rundir import RunDir
 
 SMALL = {"card.horizon": 20, "real_episodes": 5, "random_episodes": 3, "episodes_per_epoch": 2, "max_epochs": 1,
          "verify_retries": 0, "sac.steps_per_epoch": 200, "sac.eval_every": 200, "sac.learning_starts": 50,
+         "polish.iterations": 20, "polish.eval_every": 10,
          "sac.eval_episodes": 1, "sac.batch_size": 32, "sac.net_arch": "16,16", "sac.buffer_size": 2000,
          "distill.max_iters": 4, "distill.rollouts": 10}
 

@@ -20,6 +20,7 @@ HAVE_SBX = importlib.util.find_spec("sbx") is not None
 # a tiny real run (pendulum, 40-step horizon): 4 random episodes, then shielded ones
 TINY = {"card.horizon": 40, "real_episodes": 7, "episodes_per_epoch": 2, "max_epochs": 2, "verify_retries": 0,
         "sac.steps_per_epoch": 400, "sac.eval_every": 200, "sac.learning_starts": 100, "sac.eval_episodes": 1,
+        "polish.iterations": 20, "polish.eval_every": 10,
         "sac.batch_size": 64, "sac.net_arch": "32,32", "distill.max_iters": 15,
         "distill.rollouts": 20}
 

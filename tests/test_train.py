@@ -26,6 +26,7 @@ TINY = {
     "max_epochs": 3,
     "verify_retries": 1,
     "sac.steps_per_epoch": 400,
+    "polish.iterations": 20, "polish.eval_every": 10,
     "sac.eval_every": 200,
     "sac.learning_starts": 100,
     "sac.eval_episodes": 1,
@@ -83,9 +84,11 @@ def test_end_to_end_tiny_run(tmp_path):
         assert float(e["model_seconds"]) >= 0 and float(e["network_seconds"]) > 0
         assert 0 < float(e["theorem1_bound"]) <= 1
     assert result.summary["real_episodes"] == len(metrics)
-    # every event line is JSON
-    for line in (d / "events.jsonl").read_text().splitlines():
-        json.loads(line)
+    # every event line is JSON; each epoch after the random one polished its network (kept or not)
+    events = [json.loads(line) for line in (d / "events.jsonl").read_text().splitlines()]
+    polished = [e for e in events if e["event"] == "polish"]
+    assert polished and all(e["iterations"] == cfg["config"]["polish"]["iterations"] for e in polished)
+    assert all(e["return_after"] >= e["return_before"] for e in polished)
 
 
 def test_same_seed_gives_same_metrics(tmp_path):

@@ -18,6 +18,7 @@ import pytest
 SETTINGS = {
     "card.horizon": 40, "real_episodes": 8, "episodes_per_epoch": 2, "max_epochs": 2, "verify_retries": 0,
     "sac.steps_per_epoch": 400, "sac.eval_every": 200, "sac.learning_starts": 100, "sac.eval_episodes": 1,
+    "polish.iterations": 20, "polish.eval_every": 10,
     "sac.batch_size": 64, "sac.net_arch": "32,32", "distill.max_iters": 5, "distill.max_seconds": 10_000,
     "distill.rollouts": 20,
 }

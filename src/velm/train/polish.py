@@ -65,7 +65,6 @@ class TorchModel:
     of batches (B, n) of states and (B, m) of actions; the card's sticky flags are tracked without gradient."""
 
     def __init__(self, model: Any, card: Any, model_reward: Any = None):
-        import sympy
         import torch
 
         from velm.expr import symbol
@@ -73,19 +72,19 @@ class TorchModel:
         self.n, self.m = model.n_state, model.n_action
         sn = [symbol(v) for v in card.state_names]
         an = [symbol(v) for v in card.action_names]
-        self._f = [sympy.lambdify([*sn, *an], e, modules="torch") for e in model.exprs]
-        self._flags = [sympy.lambdify(sn, e, modules="torch") for e in card.flag_exprs().values()]
+        self._f = [_torch_function([*sn, *an], e) for e in model.exprs]
+        self._flags = [_torch_function(sn, e) for e in card.flag_exprs().values()]
         if model_reward is not None:       # a learned r(s, a) (cards with ``reward: env``)
-            r = sympy.lambdify([*sn, *an], model_reward.expr, modules="torch")
+            r = _torch_function([*sn, *an], model_reward.expr)
             self._reward = lambda S2, S, A, cost, flags: r(*_cols(S), *_cols(A))
         else:
             names = [*card.state_names, *(f"prev_{s}" for s in card.state_names), *card.action_names, "cost",
                      *card.flags]
-            r = sympy.lambdify([symbol(v) for v in names], card.reward_expr(), modules="torch")
+            r = _torch_function([symbol(v) for v in names], card.reward_expr())
             self._reward = lambda S2, S, A, cost, flags: r(*_cols(S2), *_cols(S), *_cols(A), cost, *_cols(flags))
         spec = card.spec_obj()
         self._tree = spec.tree
-        self._atoms = [sympy.lambdify(sn, a.expr, modules="torch") for a in spec.atoms]
+        self._atoms = [_torch_function(sn, a.expr) for a in spec.atoms]
         tensor = lambda v: None if v is None else torch.as_tensor(np.asarray(v, dtype=float), dtype=torch.float64)
         self.eps = tensor(model.eps)
         self.a_low, self.a_high = tensor(card.action_low), tensor(card.action_high)
@@ -134,6 +133,20 @@ class TorchModel:
 
         return torch.broadcast_to(torch.as_tensor(self._reward(S2, S, A, cost, flags), dtype=S.dtype),
                                   S.shape[:1])
+
+
+def _where(cond, a, b):
+    """torch.where with both branches in double precision (python-number branches would give float32)."""
+    import torch
+
+    return torch.where(cond, torch.as_tensor(a, dtype=torch.float64), torch.as_tensor(b, dtype=torch.float64))
+
+
+def _torch_function(args: list, expr: Any) -> Callable:
+    """``expr`` as a torch function of ``args`` (sympy's torch printer, double-precision ``where``)."""
+    import sympy
+
+    return sympy.lambdify(args, expr, modules=[{"where": _where}, "torch"])
 
 
 def _cols(X) -> list:
@@ -195,10 +208,15 @@ def polish_on_model(ctx: Any, model: Any, config: PolishConfig, evaluate: Callab
         ctx.rd.event("polish", **record)
         return record
     actor = ctx.agent.policy.actor
-    try:
-        tm = TorchModel(model, ctx.card, ctx.model_reward)
-    except Exception as exc:     # a model or reward torch cannot evaluate: SAC's network stays
-        record["skipped"] = f"the model or reward has no torch form: {exc}"
+    card = ctx.card
+    try:      # compile, and take one step from the initial box's corner, before anything changes
+        tm = TorchModel(model, card, ctx.model_reward)
+        with torch.no_grad():
+            rollout_objective(actor, tm, torch.as_tensor(np.asarray(card.init_low, dtype=float)[None]), None, 1,
+                              config.safety_weight, config.margin, config.headroom)
+    except (TypeError, ValueError, NameError, AttributeError, KeyError, SyntaxError, RuntimeError) as exc:
+        # a model or reward torch cannot evaluate: SAC's network stays
+        record["skipped"] = f"the model or reward has no torch form: {type(exc).__name__}: {exc}"
         ctx.rd.event("polish", **record)
         log.warning("model-gradient polish skipped: %s", record["skipped"])
         return record
@@ -207,7 +225,7 @@ def polish_on_model(ctx: Any, model: Any, config: PolishConfig, evaluate: Callab
     params = [p for name, p in actor.named_parameters() if not name.startswith("log_std")]
     opt = torch.optim.Adam(params, lr=config.learning_rate)
     rng = np.random.default_rng(ctx.cfg.seed * 7919 + 31 * epoch + 5)
-    card, H, B = ctx.card, ctx.card.horizon, config.batch
+    H, B = card.horizon, config.batch
     eps = np.asarray(model.eps, dtype=float)
     skipped = accepted = 0
     lr = config.learning_rate
