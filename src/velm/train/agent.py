@@ -17,7 +17,8 @@ from velm.errors import ConfigError
 from velm.train.config import SAC_BACKENDS
 
 __all__ = ["EarlyStopping", "sac_class", "sac_kwargs", "new_sac", "load_sac", "sac_bytes", "AGENT_FILES",
-           "model_env", "train_on_model", "return_on_model", "unsafe_share_on_model", "polish", "train_while_unsafe", "feed_replay"]
+           "model_env", "train_on_model", "return_on_model", "unsafe_share_on_model", "polish", "train_while_unsafe",
+           "feed_replay"]
 
 _AGENT_FILE = "checkpoint/sac.zip"
 _REPLAY_FILE = "checkpoint/replay.pkl"
