@@ -36,7 +36,7 @@ def polish_run(run_dir: str) -> dict:
     model = policy.shield.model
     ctx = SimpleNamespace(agent=policy.agent, card=card, model_reward=None, cfg=cfg,
                           state=SimpleNamespace(epoch=policy.epoch), rd=SimpleNamespace(event=lambda k, **kw: None))
-    seed = 104_729 + cfg.seed + 7919 * policy.epoch
+    seed = agent_mod.model_check_seed(ctx)
     t0 = time.perf_counter()
     record = polish_on_model(ctx, model, cfg.polish, lambda: agent_mod.return_on_model(ctx, model, seed))
     record["wall"] = time.perf_counter() - t0

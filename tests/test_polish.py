@@ -95,7 +95,7 @@ def test_polish_raises_the_model_return_of_an_untrained_network_and_keeps_it_saf
     model = ctx.card.true_model(eps=0.0)
     before = agent_mod.return_on_model(ctx, model, seed=5)
     seconds = agent_mod.polish(ctx, model)
-    after = agent_mod.return_on_model(ctx, model, seed=104_729 + 7919)
+    after = agent_mod.return_on_model(ctx, model, seed=agent_mod.model_check_seed(ctx))
     record = [kw for kind, kw in events if kind == "polish"][-1]
     assert seconds > 0 and record["accepted_at"] > 0
     assert record["return_after"] > record["return_before"]

@@ -17,8 +17,8 @@ from velm.errors import ConfigError
 from velm.train.config import SAC_BACKENDS
 
 __all__ = ["EarlyStopping", "sac_class", "sac_kwargs", "new_sac", "load_sac", "sac_bytes", "AGENT_FILES",
-           "model_env", "train_on_model", "return_on_model", "unsafe_share_on_model", "polish", "train_while_unsafe",
-           "feed_replay"]
+           "model_env", "train_on_model", "model_check_seed", "return_on_model", "unsafe_share_on_model", "polish",
+           "train_while_unsafe", "feed_replay"]
 
 _AGENT_FILE = "checkpoint/sac.zip"
 _REPLAY_FILE = "checkpoint/replay.pkl"
@@ -196,6 +196,11 @@ def train_on_model(ctx, model: Any, steps: int) -> float:
 UNSAFE_ROLLOUTS = 20
 
 
+def model_check_seed(ctx) -> int:
+    """The seed of the epoch's model checks (:func:`return_on_model` in the retraining and the polish)."""
+    return 104_729 + ctx.cfg.seed + 7919 * ctx.state.epoch
+
+
 def return_on_model(ctx, model: Any, seed: int) -> tuple[float, float]:
     """The mean return of :data:`UNSAFE_ROLLOUTS` deterministic rollouts of ``ctx.agent`` on the learned model
     (initial states from the card's initial set, noise inside +-eps) and the share of them with a step outside
@@ -217,7 +222,7 @@ def polish(ctx, model: Any) -> float:
     from velm.train.polish import polish_on_model
 
     t0 = time.perf_counter()
-    seed = 104_729 + ctx.cfg.seed + 7919 * ctx.state.epoch
+    seed = model_check_seed(ctx)
     polish_on_model(ctx, model, ctx.cfg.polish, lambda: return_on_model(ctx, model, seed))
     return time.perf_counter() - t0
 
@@ -229,7 +234,7 @@ def train_while_unsafe(ctx, model: Any, times: int) -> float:
     unsafe. Returns the seconds spent training."""
     s, epoch = ctx.cfg.sac, ctx.state.epoch
     seconds = 0.0
-    seed = 104_729 + ctx.cfg.seed + 7919 * epoch
+    seed = model_check_seed(ctx)
     share = unsafe_share_on_model(ctx, model, seed)
     for attempt in range(times):
         if share == 0.0:

@@ -86,7 +86,6 @@ class TorchModel:
         self._tree = spec.tree
         self._atoms = [_torch_function(sn, a.expr) for a in spec.atoms]
         tensor = lambda v: None if v is None else torch.as_tensor(np.asarray(v, dtype=float), dtype=torch.float64)
-        self.eps = tensor(model.eps)
         self.a_low, self.a_high = tensor(card.action_low), tensor(card.action_high)
         self.clip_low, self.clip_high = tensor(card.state_clip_low), tensor(card.state_clip_high)
 
@@ -95,27 +94,35 @@ class TorchModel:
         import torch
 
         cols = [*_cols(S), *_cols(A)]
-        S2 = torch.stack([torch.broadcast_to(torch.as_tensor(f(*cols), dtype=S.dtype), S.shape[:1])
-                          for f in self._f], dim=1)
+        S2 = torch.stack([_column(f(*cols), S) for f in self._f], dim=1)
         if noise is not None:
             S2 = S2 + noise
         if self.clip_low is not None:
             S2 = torch.maximum(torch.minimum(S2, self.clip_high), self.clip_low)
         return S2
 
-    def safety_loss(self, S, margin: float = 0.0):
-        """L(s, φ) of Definition 3 per row (relu of each atom's g, max over and, min over or), with every g
-        raised by ``margin``."""
+    def safety_losses(self, S, margins: tuple[float, ...] = (0.0,)) -> list:
+        """L(s, φ) of Definition 3 per row (relu of each atom's g, max over and, min over or), once for each of
+        ``margins`` (every g raised by it); the atoms are evaluated once."""
         import torch
 
-        def fold(tree):
+        gs = [_column(atom(*_cols(S)), S) for atom in self._atoms]
+
+        def fold(tree, margin):
             if tree[0] == "atom":
-                g = self._atoms[tree[1]](*_cols(S))
-                return torch.relu(torch.broadcast_to(torch.as_tensor(g, dtype=S.dtype), S.shape[:1]) + margin)
-            parts = torch.stack([fold(t) for t in tree[1]])
+                return torch.relu(gs[tree[1]] + margin)
+            parts = torch.stack([fold(t, margin) for t in tree[1]])
             return parts.amax(0) if tree[0] == "and" else parts.amin(0)
 
-        return fold(self._tree)
+        return [fold(self._tree, margin) for margin in margins]
+
+    def safety_loss(self, S, margin: float = 0.0):
+        """L(s, φ) of Definition 3 per row, with every atom's g raised by ``margin``."""
+        return self.safety_losses(S, (margin,))[0]
+
+    def scale_action(self, a):
+        """Actions in [-1, 1] (SB3's squashed ones) scaled to the action box."""
+        return self.a_low + 0.5 * (a + 1.0) * (self.a_high - self.a_low)
 
     def update_flags(self, flags, S2):
         """The sticky flags after reaching ``S2`` (no gradient)."""
@@ -123,16 +130,12 @@ class TorchModel:
 
         if not self._flags:
             return flags
-        hit = torch.stack([torch.broadcast_to(torch.as_tensor(f(*_cols(S2)), dtype=S2.dtype), S2.shape[:1])
-                           for f in self._flags], dim=1)
+        hit = torch.stack([_column(f(*_cols(S2)), S2) for f in self._flags], dim=1)
         return torch.maximum(flags, hit.detach())
 
     def reward(self, S2, S, A, cost, flags):
         """The reward of the transitions (S, A) -> S2 with ``cost`` (1 where S2 is unsafe) and the flags."""
-        import torch
-
-        return torch.broadcast_to(torch.as_tensor(self._reward(S2, S, A, cost, flags), dtype=S.dtype),
-                                  S.shape[:1])
+        return _column(self._reward(S2, S, A, cost, flags), S)
 
 
 def _where(cond, a, b):
@@ -153,6 +156,13 @@ def _cols(X) -> list:
     return [X[:, i] for i in range(X.shape[1])]
 
 
+def _column(value, like):
+    """A lambdified result (a tensor, or a number for a constant expression) as a column of ``like``'s rows."""
+    import torch
+
+    return torch.broadcast_to(torch.as_tensor(value, dtype=like.dtype), like.shape[:1])
+
+
 def _squashed_action(actor: Any, S):
     """SB3's deterministic SAC action for states ``S`` in [-1, 1]: tanh of the actor's mean."""
     import torch
@@ -164,7 +174,7 @@ def _squashed_action(actor: Any, S):
 def _deterministic_action(actor: Any, S, tm: TorchModel):
     """SB3's deterministic SAC action for states ``S``, scaled to the action box (what
     ``agent.predict(s, deterministic=True)`` returns)."""
-    return tm.a_low + 0.5 * (_squashed_action(actor, S) + 1.0) * (tm.a_high - tm.a_low)
+    return tm.scale_action(_squashed_action(actor, S))
 
 
 def rollout_objective(actor: Any, tm: TorchModel, S0, noise, horizon: int, safety_weight: float,
@@ -180,12 +190,13 @@ def rollout_objective(actor: Any, tm: TorchModel, S0, noise, horizon: int, safet
     penalty = torch.zeros(S0.shape[0], dtype=S0.dtype)
     for t in range(horizon):
         a = _squashed_action(actor, S)
-        A = tm.a_low + 0.5 * (a + 1.0) * (tm.a_high - tm.a_low)
+        A = tm.scale_action(a)
         S2 = tm.step(S, A, None if noise is None else noise[t])
-        cost = (tm.safety_loss(S2) > 0).to(S0.dtype).detach()
+        loss, tightened = tm.safety_losses(S2, (0.0, margin))
+        cost = (loss > 0).to(S0.dtype).detach()
         flags = tm.update_flags(flags, S2)
         ret = ret + tm.reward(S2, S, A, cost, flags)
-        penalty = penalty + (tm.safety_loss(S2, margin) if margin else tm.safety_loss(S2))
+        penalty = penalty + tightened
         if headroom:
             penalty = penalty + torch.relu(a.abs() - (1.0 - headroom)).sum(dim=1)
         S = S2
