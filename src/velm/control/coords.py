@@ -7,7 +7,8 @@ the linearised dynamics are (nearly) block diagonal and a box-by-box sweep stays
 
 Soundness: T has dyadic entries (multiples of 2^-20), so it is the same matrix as a double array and as exact
 rationals; T^-1 is computed exactly in rationals. The model in z coordinates is z' = T f(T^-1 z, a) with the
-error |T| eps (rounded up): for every z in a box, T F(T^-1 z, a) lies in the transformed F. Boxes are moved
+error |T| eps (rounded up): for every z in a box, T F(T^-1 z, a) lies in the transformed F. Its programs are
+the model's compiled ones composed with the change of coordinates (``velm.reach.compose``). Boxes are moved
 between coordinates by interval matrix-vector products with outward rounding.
 """
 
@@ -20,10 +21,8 @@ import numpy as np
 import sympy
 from numba import njit
 
-from velm.expr import symbol
 from velm.rounding import ETA_FLOOR, enclose_rational, gamma, next_down, next_up, up_factor
 from velm.control.lqr import trajectory_jacobians
-from velm.reach.compiled import ExactJacobian
 
 __all__ = ["Coordinates", "identity_coordinates", "modal_coordinates", "interval_matvec", "interval_matvec_point",
            "closed_loop_matrix"]
@@ -157,53 +156,24 @@ class Coordinates:
         return np.asarray(K, dtype=float) @ M
 
     def model(self, model):
-        """The model in z coordinates: z' = T f(T^-1 z, a), eps_z = |T| eps rounded up."""
+        """The model in z coordinates for ``velm.reach``: z' = T f(T^-1 z, a), eps_z = |T| eps rounded up, as a
+        :class:`velm.reach.PrecompiledModel` whose programs are the model's own, composed with the change of
+        coordinates (``velm.reach.compose``; no sympy expressions are built). Cached per model."""
         if self.identity:
             return model
         cache = self.__dict__.setdefault("_models", {})
         if id(model) in cache and cache[id(model)][0] is model:
             return cache[id(model)][1]
-        zmodel = self._transform(model)
-        cache[id(model)] = (model, zmodel)
-        return zmodel
-
-    def _transform(self, model):
-        from velm.model import SymbolicModel
+        from velm.reach.compiled import PrecompiledModel, compile_model
+        from velm.reach.compose import change_coordinates
         n = self.n
         znames = _fresh_names(n, [*model.state_names, *model.action_names])
-        z = [symbol(nm) for nm in znames]
-        s_of_z = {symbol(nm): sum(self.Tinv_exact[i, j] * z[j] for j in range(n))
-                  for i, nm in enumerate(model.state_names)}
-        fz = [e.xreplace(s_of_z) for e in model.exprs]
-        Tq = [[sympy.Rational(Fraction(float(self.T[i, j]))) for j in range(n)] for i in range(n)]
-        exprs = [sum(Tq[k][l] * fz[l] for l in range(n) if Tq[k][l] != 0) for k in range(n)]
         eps = _transformed_eps(self.T, np.asarray(model.eps, dtype=float))
-        zmodel = SymbolicModel(znames, model.action_names, exprs, eps,
-                               meta={"coordinates": "z = T s", "T": self.T.tolist()})
-        # the exact Jacobian of these very expressions and symbols, for velm.reach (``jacobian=``, see below)
-        jac = ExactJacobian(tuple(zmodel.exprs), tuple(zmodel.symbols), self._chain_rule_jacobian(model, s_of_z, Tq))
-        self.__dict__.setdefault("_jacobians", {})[id(zmodel)] = (zmodel, jac)
+        Tinv = [[self.Tinv_exact[i, j] for j in range(n)] for i in range(n)]
+        compiled = change_coordinates(compile_model(model), model.symbols, self.T, Tinv)
+        zmodel = PrecompiledModel(tuple(znames), tuple(model.action_names), eps, compiled)
+        cache[id(model)] = (model, zmodel)
         return zmodel
-
-    def jacobian(self, zmodel) -> ExactJacobian | None:
-        """The exact Jacobian (chain rule) of a model returned by :meth:`model`, to pass to ``velm.reach``
-        (``reach_batch(..., jacobian=...)``); None for any other model."""
-        hit = self.__dict__.get("_jacobians", {}).get(id(zmodel))
-        return hit[1] if hit is not None and hit[0] is zmodel else None
-
-    def _chain_rule_jacobian(self, model, s_of_z: dict, Tq: list) -> tuple:
-        """d z'_k / d (z, a) = sum_l T_kl (d f_l / d (s, a))(T^-1 z, a) [T^-1 on the state columns], exactly
-        (rational T and T^-1): the same derivatives as differentiating the transformed expressions, which
-        sympy does 10-25x slower on their large rational coefficients (lalo: ~4 s per set of coordinates)."""
-        n, Ti = self.n, self.Tinv_exact
-        syms = list(model.symbols)
-        zero = sympy.Integer(0)
-        D = [[sympy.diff(f, v) for v in syms] for f in model.exprs]
-        Dz = [[d.xreplace(s_of_z) if d != 0 else zero for d in row] for row in D]
-        W = [[sympy.Add(*[Dz[l][i] * Ti[i, j] for i in range(n) if Dz[l][i] != 0 and Ti[i, j] != 0])
-              for j in range(n)] + Dz[l][n:] for l in range(n)]
-        return tuple(tuple(sympy.Add(*[Tq[k][l] * W[l][j] for l in range(n) if Tq[k][l] != 0 and W[l][j] != 0])
-                           for j in range(len(syms))) for k in range(n))
 
     def z_of(self, S: np.ndarray) -> np.ndarray:
         """T s in double precision (for choosing the fallback action)."""

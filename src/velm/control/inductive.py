@@ -101,7 +101,6 @@ def inductive_sweep(model, K: np.ndarray, b: np.ndarray, low: np.ndarray, high: 
     if transformed:
         clip = options.pop("state_clip", None)   # replaced by a containment condition, see clip_excess
         zmodel = coords.model(model)
-        options["jacobian"] = coords.jacobian(zmodel)
         model = zmodel
         if not in_coords:
             K = coords.gains(K)
@@ -194,7 +193,6 @@ def _in_coordinates(model, options: dict | None, coords: Coordinates | None) -> 
         return model, options, None
     clip = options.pop("state_clip", None)
     zmodel = coords.model(model)
-    options["jacobian"] = coords.jacobian(zmodel)
     return zmodel, options, clip
 
 

@@ -1,6 +1,6 @@
 """Sound Taylor-model reachability of discrete-time closed loops (see docs/soundness.md).
 
-``ReachOptions``, ``Status`` and ``ExactJacobian`` load without the compiled kernels; the engine's names load
+``ReachOptions``, ``Status`` and ``PrecompiledModel`` load without the compiled kernels; the engine's names load
 them on first use.
 """
 
@@ -9,11 +9,11 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from velm.reach.compiled import ExactJacobian
+from velm.reach.compiled import PrecompiledModel
 from velm.reach.options import ReachOptions, Status
 
 __all__ = [
-    "BatchReachResult", "CompiledModel", "ExactJacobian", "ReachOptions", "ReachResult", "Status", "StepTM",
+    "BatchReachResult", "CompiledModel", "PrecompiledModel", "ReachOptions", "ReachResult", "Status", "StepTM",
     "SymbolicSet", "compile_model", "reach", "reach_batch", "split_box",
 ]
 

@@ -1,9 +1,9 @@
-"""A model's dynamics and interval Jacobian compiled once for the engine, and the exact-Jacobian channel.
+"""A model's dynamics and interval Jacobian compiled once for the engine, and models given by their programs.
 
 The engine needs f (a ``linear_head`` TM program) and the symbolic derivatives of f over states and actions
-(an interval program, soundness.md §5-§6). By default sympy differentiates the expressions; a caller that
-knows the exact derivatives in a cheaper form passes them as an :class:`ExactJacobian` (the modal coordinates
-of ``velm.control.coords`` do: the chain rule through the rational change of coordinates).
+(an interval program, soundness.md §5-§6), compiled from the model's sympy expressions (``sympy.diff``). A
+:class:`PrecompiledModel` carries these programs itself, with no expressions: the model in modal coordinates
+(``velm.control.coords``) is one, composed from the original's programs by ``velm.reach.compose``.
 """
 
 from __future__ import annotations
@@ -19,24 +19,7 @@ from velm.errors import ReachError
 from velm.interval import eval_sympy
 from velm.reach.program import Program, compile_program
 
-__all__ = ["ExactJacobian", "CompiledModel", "compile_model"]
-
-
-@dataclass(frozen=True)
-class ExactJacobian:
-    """The exact derivatives ``rows[i][j] = d exprs[i] / d symbols[j]`` (sympy) of a model's expressions over its
-    states and actions, tied to those very expression and symbol objects: :func:`compile_model` accepts it only
-    for a model whose ``exprs`` and ``symbols`` are them (identity, not equality)."""
-
-    exprs: tuple
-    symbols: tuple
-    rows: tuple
-
-    def matches(self, model: Any) -> bool:
-        exprs, syms = tuple(model.exprs), tuple(model.symbols)
-        return (len(self.exprs) == len(exprs) and len(self.symbols) == len(syms)
-                and all(a is b for a, b in zip(self.exprs, exprs)) and all(a is b for a, b in zip(self.symbols, syms))
-                and len(self.rows) == len(exprs) and all(len(r) == len(syms) for r in self.rows))
+__all__ = ["CompiledModel", "PrecompiledModel", "compile_model"]
 
 
 @dataclass
@@ -61,8 +44,32 @@ class CompiledModel:
         return list(zip(self.jac_rows.tolist(), self.jac_cols.tolist()))
 
 
+@dataclass(frozen=True)
+class PrecompiledModel:
+    """A model for the engine given by its compiled programs (``compiled``), its names and its error bound eps
+    (n,); it has no expressions, so it cannot be simulated or checked against a formula over its own states."""
+
+    state_names: tuple
+    action_names: tuple
+    eps: np.ndarray
+    compiled: CompiledModel
+
+    @property
+    def n_state(self) -> int:
+        return len(self.state_names)
+
+    @property
+    def n_action(self) -> int:
+        return len(self.action_names)
+
+    @property
+    def symbols(self) -> tuple:
+        from velm.expr import symbol
+        return tuple(symbol(nm) for nm in (*self.state_names, *self.action_names))
+
+
 @lru_cache(maxsize=128)
-def _compile_cached(exprs: tuple, symbols: tuple, n: int, rows: tuple | None) -> CompiledModel:
+def _compile_cached(exprs: tuple, symbols: tuple, n: int) -> CompiledModel:
     m = len(symbols) - n
     f = compile_program(list(exprs), list(symbols), linear_head=True)
     entries, jexprs = [], []
@@ -70,7 +77,7 @@ def _compile_cached(exprs: tuple, symbols: tuple, n: int, rows: tuple | None) ->
     chi = np.zeros((n, n + m))
     for i, e in enumerate(exprs):
         for j, s in enumerate(symbols):
-            d = sympy.diff(e, s) if rows is None else rows[i][j]
+            d = sympy.diff(e, s)
             if d == 0:
                 continue
             if not d.free_symbols:
@@ -85,19 +92,12 @@ def _compile_cached(exprs: tuple, symbols: tuple, n: int, rows: tuple | None) ->
                          np.array([j for _, j in entries], dtype=np.int64), clo, chi, costly)
 
 
-def compile_model(model: Any, jacobian: ExactJacobian | None = None) -> CompiledModel:
-    """Compile a SymbolicModel's expressions and their Jacobian once (cached on the expressions).
-
-    ``jacobian`` gives the exact derivatives instead of ``sympy.diff``; it must belong to this model's very
-    expressions and symbols (:meth:`ExactJacobian.matches`), else ``ReachError``."""
-    syms = tuple(model.symbols)
-    exprs = tuple(model.exprs)
-    rows = None
-    if jacobian is not None:
-        if not isinstance(jacobian, ExactJacobian):
-            raise ReachError(f"jacobian must be a velm.reach.ExactJacobian, got {type(jacobian).__name__}")
-        if not jacobian.matches(model):
-            raise ReachError("jacobian was built for other expressions or symbols than this model's (pass the "
-                             "ExactJacobian of this very model, or none)")
-        rows = jacobian.rows
-    return _compile_cached(exprs, syms, model.n_state, rows)
+def compile_model(model: Any) -> CompiledModel:
+    """Compile a SymbolicModel's expressions and their Jacobian once (cached on the expressions); a
+    :class:`PrecompiledModel` gives its own programs."""
+    if isinstance(model, PrecompiledModel):
+        if model.compiled.n != model.n_state or model.compiled.m != model.n_action:
+            raise ReachError(f"a precompiled model's programs are for {model.compiled.n} states and "
+                             f"{model.compiled.m} actions, its names for {model.n_state} and {model.n_action}")
+        return model.compiled
+    return _compile_cached(tuple(model.exprs), tuple(model.symbols), model.n_state)

@@ -37,7 +37,7 @@ import sympy
 from velm.errors import ReachError
 from velm.interval import Interval, eval_sympy
 from velm.reach import jit
-from velm.reach.compiled import CompiledModel, ExactJacobian, compile_model
+from velm.reach.compiled import CompiledModel, compile_model
 from velm.reach.inputs import BatchInputs, check_inputs
 from velm.reach.options import ReachOptions, Status
 from velm.reach.program import Program, compile_program
@@ -618,7 +618,6 @@ def reach_batch(
     state_clip: tuple[Any, Any] | None = None,
     keep_tms: bool = False,
     t0: int = 0,
-    jacobian: ExactJacobian | None = None,
     **option_kwargs: Any,
 ) -> BatchReachResult:
     """Reachable-set enclosures for B controllers and/or B initial boxes in one vectorised computation.
@@ -628,12 +627,11 @@ def reach_batch(
     computed on the Taylor models, the per-step loss and the loss over steps 1..horizon.
 
     ``options`` (:class:`ReachOptions`) tunes the engine; its fields may also be given as keywords
-    (``order=3``), which replace those of ``options``. ``jacobian`` passes the model's exact derivatives
-    (:class:`ExactJacobian`) instead of differentiating the expressions. Every argument is checked
+    (``order=3``), which replace those of ``options``. Every argument is checked
     (``ReachError`` naming it). Each element's result is independent of the rest of its batch.
     """
     opts = _options(options, option_kwargs)
-    cm = compile_model(model, jacobian)
+    cm = compile_model(model)
     inp = check_inputs(cm.n, cm.m, model.eps, K, b, low, high, init_boxes, horizon, t0, state_clip)
     engine = _Engine(cm, inp, opts, spec, model.state_names, tuple(model.symbols), bool(keep_tms))
     with np.errstate(all="ignore"):
@@ -652,7 +650,6 @@ def reach(
     keep_tms: bool = False,
     t0: int = 0,
     split: int | None = None,
-    jacobian: ExactJacobian | None = None,
     **option_kwargs: Any,
 ) -> ReachResult:
     """Reachable-set enclosure of one closed loop (see :func:`reach_batch`).
@@ -665,7 +662,7 @@ def reach(
     opts = _options(options, option_kwargs)
     if split is not None and (isinstance(split, bool) or not isinstance(split, int) or split < 1):
         raise ReachError(f"split must be a positive integer or None, got {split!r}")
-    common = dict(spec=spec, options=opts, state_clip=state_clip, t0=t0, jacobian=jacobian)
+    common = dict(spec=spec, options=opts, state_clip=state_clip, t0=t0)
     K = np.asarray(controller.K)[None]
     b = np.asarray(controller.b)[None]
     res = reach_batch(model, K, b, controller.low, controller.high, init_box, horizon, keep_tms=keep_tms, **common)

@@ -72,7 +72,6 @@ def recheck_tubes(tubes: Sequence[VerifiedController], model, spec, *,
         if not first.coords.identity:
             clip = options.pop("state_clip")
             zmodel = first.coords.model(model)
-            options["jacobian"] = first.coords.jacobian(zmodel)
         K = np.concatenate([tubes[k].controller_z.K for k in members])[:, None]     # (sum H, 1, m, n)
         b = np.concatenate([tubes[k].controller_z.b for k in members])[:, None]
         init = np.concatenate([np.asarray(tubes[k].boxes, float)[:-1] for k in members])
