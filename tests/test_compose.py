@@ -132,3 +132,13 @@ def test_precompiled_model_must_match_its_names():
     bad = PrecompiledModel(zm.state_names[:1], zm.action_names, zm.eps[:1], zm.compiled)
     with pytest.raises(ReachError, match="precompiled"):
         compile_model(bad)
+
+
+def test_composing_twice_or_a_wrong_shape_is_refused():
+    case, co = _case("lalo")
+    zm = co.model(case.model)
+    with pytest.raises(ReachError, match="already composed"):
+        change_coordinates(zm.compiled, zm.symbols, co.T, [[co.Tinv_exact[i, j] for j in range(co.n)]
+                                                            for i in range(co.n)])
+    with pytest.raises(ReachError, match="must be"):
+        change_coordinates(compile_model(case.model), case.model.symbols, co.T[:2, :2], [[1, 0], [0, 1]])

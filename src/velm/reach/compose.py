@@ -34,6 +34,7 @@ from typing import Sequence
 
 import numpy as np
 
+from velm.errors import ReachError
 from velm.interval import Interval
 from velm.rounding import enclose_rational
 from velm.reach.compiled import CompiledModel
@@ -135,7 +136,13 @@ def change_coordinates(cm: CompiledModel, symbols: Sequence, T: np.ndarray, Tinv
     (module docstring). ``T`` doubles (exact), ``Tinv`` its exact rational inverse (sympy Rationals or
     Fractions)."""
     n, m = cm.n, cm.m
-    Tq = [[Fraction(float(x)) for x in row] for row in np.asarray(T, dtype=float)]
+    if cm.jac is not None and len(cm.jac.exprs) != len(cm.jac.outputs):
+        raise ReachError("change_coordinates needs a model compiled from its expressions (compile_model of a "
+                         "SymbolicModel), not an already composed one: compose the coordinate changes first")
+    T = np.asarray(T, dtype=float)
+    if T.shape != (n, n) or len(Tinv) != n or any(len(row) != n for row in Tinv):
+        raise ReachError(f"T and its inverse must be {n} x {n} for a model with {n} states")
+    Tq = [[Fraction(float(x)) for x in row] for row in T]
     Ti = [[Fraction(int(q.p), int(q.q)) if hasattr(q, "p") else Fraction(q) for q in row] for row in Tinv]
     return CompiledModel(n, m, _compose_f(cm.f, n, m, Tq, Ti), *_compose_jacobian(cm, tuple(symbols), Tq, Ti),
                          costly_jacobian=cm.costly_jacobian)

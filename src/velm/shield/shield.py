@@ -55,6 +55,7 @@ from velm.control.distill import VerifiedController
 from velm.control.policy import as_batch_policy
 from velm.errors import ConfigError, VerificationFailed
 from velm.shield.pointeval import PointEnclosure
+from numba import njit
 
 __all__ = ["Shield", "ShieldStats"]
 
@@ -312,28 +313,9 @@ class Shield:
             bounds.append(jk)
         if not tubes:
             return None
-        idx = np.array(tubes)
-        J = max(bounds)
-        fits = (np.array(rows)[:, None] <= self._neg_lo_hi[idx, :J]).all(axis=-1)
-        if min(bounds) < J:
-            fits &= np.arange(J)[None] < np.array(bounds)[:, None]
-        if targets:
-            fits &= self.target_ok[idx, :J]
-        hit = self._pick(fits, tubes.index(prefer) if prefer in tubes else 0)
-        return None if hit is None else (tubes[hit[0]], hit[1])
-
-    @staticmethod
-    def _pick(fits: np.ndarray, prefer: int) -> tuple[int, int] | None:
-        """The (tube, largest index) of a True entry of fits (K, J): tube ``prefer`` if it has one, else the first."""
-        has = fits.any(axis=1)
-        if has[prefer]:
-            k = prefer
-        elif has.any():
-            k = int(has.argmax())
-        else:
-            return None
-        row = fits[k]
-        return k, len(row) - 1 - int(row[::-1].argmax())
+        k, j = _largest_box(np.array(rows), np.array(tubes, dtype=np.int64), np.array(bounds, dtype=np.int64),
+                            self._neg_lo_hi, self.target_ok, targets, prefer)
+        return None if k < 0 else (int(k), int(j))
 
     def _filter(self, s: np.ndarray, t: int, a_nn: np.ndarray, start: tuple) -> tuple[np.ndarray, bool]:
         a_nn = np.minimum(np.maximum(a_nn, self.low), self.high)
@@ -486,3 +468,32 @@ class Shield:
         st.seconds += time.perf_counter() - start[0]
         st.cpu_seconds += time.process_time() - start[1]
         return actions, need
+
+
+@njit(cache=True)
+def _largest_box(rows, tubes, bounds, neg_lo_hi, target_ok, targets, prefer):
+    """(tube, index) of the box a set lies in (``Shield._search``): ``rows[c]`` is the set as [-lo, hi] in tube
+    ``tubes[c]``'s coordinates, tested against that tube's boxes j < ``bounds[c]`` (``target_ok`` ones when
+    ``targets``) from the largest j down; tube ``prefer`` if it has one, else the first in ``tubes`` order;
+    (-1, -1) if none."""
+    width = rows.shape[1]
+    first_k, first_j = -1, -1
+    for c in range(rows.shape[0]):
+        k = tubes[c]
+        if first_k >= 0 and k != prefer:
+            continue
+        for j in range(bounds[c] - 1, -1, -1):
+            if targets and not target_ok[k, j]:
+                continue
+            inside = True
+            for q in range(width):
+                if not rows[c, q] <= neg_lo_hi[k, j, q]:
+                    inside = False
+                    break
+            if inside:
+                if k == prefer:
+                    return k, j
+                if first_k < 0:
+                    first_k, first_j = k, j
+                break
+    return first_k, first_j
