@@ -110,9 +110,6 @@ class _Tube:
         self.verified = verified
         self.lo_rows = boxes[..., 0].tolist()
         self.hi_rows = boxes[..., 1].tolist()
-        # hull_*[j]: the bounding box of B_0..B_j (a set outside it is in none of them: a cheap rejection)
-        self.hull_lo = np.minimum.accumulate(boxes[..., 0], axis=0).tolist()
-        self.hull_hi = np.maximum.accumulate(boxes[..., 1], axis=0).tolist()
         self.ok_rows = (np.asarray(verified.box_loss, dtype=float) == 0.0).tolist()
         H = ctrl.horizon
         self.H = H
@@ -147,11 +144,6 @@ class _Tube:
 
     def z_batch(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return (lo, hi) if self.ident else interval_matvec(self.T, self.Tr, lo, hi)
-
-    def in_hull(self, j: int, lo: list, hi: list) -> bool:
-        """[lo, hi] inside the bounding box of B_0..B_j (necessary for being inside one of them)."""
-        return (all(x >= y for x, y in zip(lo, self.hull_lo[j]))
-                and all(x <= y for x, y in zip(hi, self.hull_hi[j])))
 
     def in_box(self, i: int, lo: list, hi: list) -> bool:
         """[lo, hi] (in this tube's coordinates) inside box B_i."""
@@ -217,6 +209,7 @@ class Shield:
         self._neg_lo_hi = np.ascontiguousarray(np.concatenate([-self.box_lo, self.box_hi], axis=-1))
         self.target_ok = ok                                                              # (K, Hmax+1)
         self.looped = np.array([tb.wrap is not None for tb in self._tubes])           # (K,): admissible at any t
+        self._tube_ids = np.arange(len(checked), dtype=np.int64)
         self.enclosure = PointEnclosure(model, state_clip)
         self.policy = None if policy is None else as_batch_policy(policy, model.n_action)
         self.landing: tuple[int, int] | None = None
@@ -288,33 +281,20 @@ class Shield:
     def _search(self, lo: list, hi: list, limits: list[int], prefer: int, targets: bool,
                 known: tuple[list, list] | None = None) -> tuple[int, int] | None:
         """(tube, index) of a box B^k_i, i < limits[k] (a target box when ``targets``), that contains the
-        enclosure of T_k [lo, hi]: tube ``prefer`` if it has one, else the first; the largest index in the tube.
-        Tubes whose hull of their admissible boxes does not contain the set are skipped without numpy.
-        ``known``: the enclosure in tube ``prefer``'s coordinates, when already computed."""
+        enclosure of T_k [lo, hi]: tube ``prefer`` if it has one, else the first; the largest index in the tube
+        (one compiled loop over all tubes, ``_largest_box``). ``known``: the enclosure in tube ``prefer``'s coordinates, when already computed."""
         own = None
-        rows, tubes, bounds = [], [], []
+        rows = []
         for k, tb in enumerate(self._tubes):
-            jk = limits[k]
-            if tb.ident:
-                zlo, zhi = lo, hi
-            elif k == prefer and known is not None:
-                zlo, zhi = known
-            else:
-                zlo, zhi = interval_matvec_point(tb.Tc, lo, hi)
-            if not tb.in_hull(jk - 1, zlo, zhi):
-                continue
             if tb.ident:
                 if own is None:
                     own = [-x for x in lo] + hi
                 rows.append(own)
-            else:
-                rows.append([-x for x in zlo] + zhi)
-            tubes.append(k)
-            bounds.append(jk)
-        if not tubes:
-            return None
-        k, j = _largest_box(np.array(rows), np.array(tubes, dtype=np.int64), np.array(bounds, dtype=np.int64),
-                            self._neg_lo_hi, self.target_ok, targets, prefer)
+                continue
+            zlo, zhi = known if k == prefer and known is not None else interval_matvec_point(tb.Tc, lo, hi)
+            rows.append([-x for x in zlo] + zhi)
+        k, j = _largest_box(np.array(rows), self._tube_ids, np.array(limits, dtype=np.int64), self._neg_lo_hi,
+                            self.target_ok, targets, prefer)
         return None if k < 0 else (int(k), int(j))
 
     def _filter(self, s: np.ndarray, t: int, a_nn: np.ndarray, start: tuple) -> tuple[np.ndarray, bool]:
