@@ -171,3 +171,24 @@ def test_rational_enclosure(p, q):
     lo, hi = enclose_rational(Fraction(p, q))
     assert Fraction(lo) <= Fraction(p, q) <= Fraction(hi)
     assert hi == lo or np.nextafter(lo, np.inf) == hi
+
+
+@pytest.mark.parametrize("clip", [False, True])
+def test_the_compiled_bounds_finish_f_exactly_as_the_list_path(clip):
+    """The one-call compiled bounds (f, eps, NaN, clip) give the very doubles of the list steps applied to the
+    kernel's enclosure of f."""
+    from velm.rounding import down, up
+
+    model = vb.card("cartpole").true_model(eps=0.01)
+    state_clip = (np.full(4, -0.5), np.full(4, 0.5)) if clip else None
+    pe = PointEnclosure(model, state_clip=state_clip, compiled=True)
+    rng = np.random.default_rng(11)
+    for _ in range(200):
+        s, a = rng.uniform(-1, 1, 4).tolist(), rng.uniform(-10, 10, 1).tolist()
+        flo, fhi = pe.enclose_f(s, a)
+        lo = [down(x - e) if e else x for x, e in zip(flo, pe.eps)]
+        hi = [up(x + e) if e else x for x, e in zip(fhi, pe.eps)]
+        if clip:
+            lo = [min(max(x, -0.5), 0.5) for x in lo]
+            hi = [min(max(x, -0.5), 0.5) for x in hi]
+        assert pe.bounds(s, a) == (lo, hi)

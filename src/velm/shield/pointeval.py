@@ -36,9 +36,11 @@ from typing import Callable, Sequence
 
 import numpy as np
 import sympy
+from numba import njit
 
 from velm.errors import ExpressionError
 from velm.reach import jit
+from velm.reach.jit import run_interval_program
 from velm.reach.program import compile_program
 from velm.rounding import (TRIG_MAX, down, enclose_rational, libm_hi, libm_lo, next_down, next_up, up, widen_hi,
                            widen_lo)
@@ -424,8 +426,10 @@ class PointEnclosure:
             self.clip = (np.broadcast_to(np.asarray(lo, float), (self.n_state,)).copy(),
                          np.broadcast_to(np.asarray(hi, float), (self.n_state,)).copy())
             self._clip_lists = (self.clip[0].tolist(), self.clip[1].tolist())
+            self._clip_lo, self._clip_hi = self.clip
         else:
             self.clip = None
+            self._clip_lo, self._clip_hi = np.full(n, -np.inf), np.full(n, np.inf)
         # scalar program with constants folded into the register file once
         self._scalar_code: list[tuple[str, int, tuple]] = []
         self._L0 = [0.0] * self._prog.n_regs
@@ -476,6 +480,10 @@ class PointEnclosure:
 
     def bounds(self, s: Sequence[float], a: Sequence[float]) -> tuple[list[float], list[float]]:
         """Sound bounds of F(s, a) for one state and action, as two lists of floats."""
+        if self._kernel is not None:   # f, eps, NaN and clip in one compiled call
+            x = np.array([*s, *a], dtype=float)
+            lo, hi = _point_bounds(*self._kernel, x, self._eps_arr, self._clip_lo, self._clip_hi)
+            return lo.tolist(), hi.tolist()
         flo, fhi = self.enclose_f(s, a)
         lo = [down(x - e) if e else x for x, e in zip(flo, self.eps)]
         hi = [up(x + e) if e else x for x, e in zip(fhi, self.eps)]
@@ -533,3 +541,32 @@ def _reach_kernel(model) -> tuple | None:
         return jit.encode_program(compile_program(list(model.exprs), list(model.symbols)))
     except ExpressionError:
         return None
+
+
+@njit(cache=True)
+def _point_bounds(codes, a0, a1, ns, ivlo, ivhi, outputs, x, eps, clip_lo, clip_hi):
+    """:meth:`PointEnclosure.bounds` in one compiled call: f at the point ``x`` (the reach engine's interval
+    kernel on a degenerate box), then the same steps as the list path: ``[down(flo - eps), up(fhi + eps)]`` where
+    eps > 0, a NaN end replaced by the infinite one, the ends clipped to [clip_lo, clip_hi] (infinite: no
+    clip)."""
+    n = eps.shape[0]
+    X = x.reshape(1, x.shape[0])
+    Jlo = np.empty((1, n, 1))
+    Jhi = np.empty((1, n, 1))
+    rows = np.arange(n)
+    cols = np.zeros(n, dtype=np.int64)
+    run_interval_program(codes, a0, a1, ns, ivlo, ivhi, outputs, X, X, rows, cols, Jlo, Jhi)
+    lo = np.empty(n)
+    hi = np.empty(n)
+    for i in range(n):
+        a, b = Jlo[0, i, 0], Jhi[0, i, 0]
+        if eps[i] != 0.0:
+            a = np.nextafter(a - eps[i], -np.inf)
+            b = np.nextafter(b + eps[i], np.inf)
+        if a != a:
+            a = -np.inf
+        if b != b:
+            b = np.inf
+        lo[i] = min(max(a, clip_lo[i]), clip_hi[i])
+        hi[i] = min(max(b, clip_lo[i]), clip_hi[i])
+    return lo, hi
