@@ -19,11 +19,15 @@ Bounds, each stated once here:
   (``_interval_products``) and enclosed outward by doubles, ``mid +- rad`` with ``rad`` rounded up.
 * Rest of z': ``sum_l T_kl rest_l`` (``scale`` by the double T_kl, which is exact, and ``add``).
 * Jacobian: ``dz'_k / dz_j = sum_{l,i} T_kl (df_l/ds_i)(s, a) Tinv_ij`` and ``dz'_k / da_j = sum_l T_kl
-  (df_l/da_j)``. A derivative that is a register of the compiled Jacobian gets the exact coefficient
-  ``sum T_kl Tinv_ij`` over the (l, i) where it occurs (one ``scale``); the constant derivatives (enclosed in
-  ``const_jac_lo/hi``) are summed with their coefficients exactly as a rational interval and enclosed outward
-  (one ``addc``, or an entry of the constant Jacobian when no register term remains). The kernel writes each
-  output entry over the constant one, so an entry is either a program output or a constant, never both.
+  (df_l/da_j)``. Each derivative of the compiled Jacobian is split once per model into its affine part
+  ``lin_e . (s, a) + const_e`` (enclosed ``mid +- rad``) and the rest (``_jacobian_heads``). The affine parts
+  are combined over (l, i) in exact rationals, with s = T^-1 z substituted, into exact rational intervals of
+  coefficients of (z, a) and of the constant, each enclosed outward (a ``scale`` per input and one ``addc``):
+  the enclosure of the affine function of (z, a) itself, with no interval taken over the hull of T^-1 [z]
+  (which loses the cancellations: 2-5x wider boxes on lalo). Every nonlinear register gets one exact
+  coefficient, summed over the (l, i) where it occurs (one ``scale``). The constant derivatives (enclosed in
+  ``const_jac_lo/hi``) are summed with their coefficients as one exact rational interval. The kernel writes
+  each output entry over the constant one, so an entry is either a program output or a constant, never both.
 """
 
 from __future__ import annotations
