@@ -49,13 +49,13 @@ from dataclasses import dataclass
 from typing import Any, Sequence
 
 import numpy as np
+from numba import njit
 
 from velm.control.coords import interval_matvec, interval_matvec_point
 from velm.control.distill import VerifiedController
 from velm.control.policy import as_batch_policy
 from velm.errors import ConfigError, VerificationFailed
 from velm.shield.pointeval import PointEnclosure
-from numba import njit
 
 __all__ = ["Shield", "ShieldStats"]
 
@@ -282,7 +282,8 @@ class Shield:
                 known: tuple[list, list] | None = None) -> tuple[int, int] | None:
         """(tube, index) of a box B^k_i, i < limits[k] (a target box when ``targets``), that contains the
         enclosure of T_k [lo, hi]: tube ``prefer`` if it has one, else the first; the largest index in the tube
-        (one compiled loop over all tubes, ``_largest_box``). ``known``: the enclosure in tube ``prefer``'s coordinates, when already computed."""
+        (one compiled loop over all tubes, ``_largest_box``). ``known``: the enclosure in tube ``prefer``'s
+        coordinates, when already computed."""
         own = None
         rows = []
         for k, tb in enumerate(self._tubes):
