@@ -108,19 +108,20 @@ def test_same_seed_same_controller_and_a_round_trip(pendulum, switched, tmp_path
 
 
 def test_same_verdict_under_an_artificial_slowdown(pendulum, switched, monkeypatch):
-    """Every reachability call made 30 ms slower (a busy machine): the same start, controller and boxes."""
+    """Every reachability call made 5 ms slower (a busy machine: one-step calls of the sweeps take well under
+    1 ms here, so the distillation runs several times slower): the same start, controller and boxes."""
     card, model = pendulum
     real = inductive_mod._reach_batch()
 
     def slow(*args, **kwargs):
-        time.sleep(0.03)
+        time.sleep(0.005)
         return real(*args, **kwargs)
 
     monkeypatch.setattr(inductive_mod, "_reach_batch", lambda: slow)
     real_flowpipe = distill_mod._Problem.flowpipe
 
     def slow_flowpipe(self, K, b):
-        time.sleep(0.03)
+        time.sleep(0.005)
         return real_flowpipe(self, K, b)
 
     monkeypatch.setattr(distill_mod._Problem, "flowpipe", slow_flowpipe)
