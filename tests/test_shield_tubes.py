@@ -149,7 +149,7 @@ def test_recheck_drops_the_tube_a_new_model_no_longer_supports():
 def test_the_compiled_box_search_matches_a_brute_force_one():
     """``_largest_box`` (the per-step search over all tubes) against the rule written out in numpy: among the
     boxes j < bound (target boxes only when asked) that contain the set, tube ``prefer`` if it has one, else the
-    first tube of the list; the largest j in the tube."""
+    first tube that has one; the largest j in the tube."""
     from velm.shield.shield import _largest_box
 
     rng = np.random.default_rng(7)
@@ -159,21 +159,20 @@ def test_the_compiled_box_search_matches_a_brute_force_one():
         hi = rng.uniform(0, 1, size=(K, H1, n))
         neg_lo_hi = np.concatenate([-lo, hi], axis=-1)
         ok = rng.random((K, H1)) < 0.7
-        tubes = rng.permutation(K)[:rng.integers(1, K + 1)].astype(np.int64)
-        bounds = rng.integers(1, H1 + 1, size=len(tubes)).astype(np.int64)
-        point = rng.uniform(-0.6, 0.6, size=(len(tubes), n))
+        bounds = rng.integers(1, H1 + 1, size=K).astype(np.int64)
+        point = rng.uniform(-0.6, 0.6, size=(K, n))
         rows = np.concatenate([-(point - 0.05), point + 0.05], axis=-1)
         targets, prefer = bool(rng.integers(2)), int(rng.integers(K))
-        fits = np.zeros((len(tubes), H1), dtype=bool)
-        for c, k in enumerate(tubes):
-            fits[c, :bounds[c]] = (rows[c] <= neg_lo_hi[k, :bounds[c]]).all(axis=-1)
+        fits = np.zeros((K, H1), dtype=bool)
+        for k in range(K):
+            fits[k, :bounds[k]] = (rows[k] <= neg_lo_hi[k, :bounds[k]]).all(axis=-1)
             if targets:
-                fits[c] &= ok[k]
+                fits[k] &= ok[k]
         has = fits.any(axis=1)
         if not has.any():
             expected = (-1, -1)
         else:
-            c = list(tubes).index(prefer) if prefer in tubes and has[list(tubes).index(prefer)] else int(has.argmax())
-            expected = (int(tubes[c]), int(np.flatnonzero(fits[c])[-1]))
-        got = _largest_box(rows, tubes, bounds, neg_lo_hi, ok, targets, prefer)
+            k = prefer if has[prefer] else int(has.argmax())
+            expected = (k, int(np.flatnonzero(fits[k])[-1]))
+        got = _largest_box(rows, bounds, neg_lo_hi, ok, targets, prefer)
         assert (int(got[0]), int(got[1])) == expected

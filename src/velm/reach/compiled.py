@@ -9,7 +9,7 @@ The engine needs f (a ``linear_head`` TM program) and the symbolic derivatives o
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cached_property, lru_cache
 from typing import Any
 
 import numpy as np
@@ -62,7 +62,7 @@ class PrecompiledModel:
     def n_action(self) -> int:
         return len(self.action_names)
 
-    @property
+    @cached_property
     def symbols(self) -> tuple:
         from velm.expr import symbol
         return tuple(symbol(nm) for nm in (*self.state_names, *self.action_names))

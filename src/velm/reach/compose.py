@@ -94,6 +94,22 @@ def _interval_products(left: Sequence[Sequence[Fraction]], right: Sequence[Seque
     return out
 
 
+def _over_z(row: Sequence[tuple[Fraction, Fraction]], Ti) -> list[tuple[Fraction, Fraction]]:
+    """Interval coefficients of an affine form over (s, a) as coefficients over (z, a), s = T^-1 z: the state
+    part times T^-1 (exact rational interval sums), the action part as it is."""
+    n = len(Ti)
+    out = []
+    for q in range(n):
+        lo = hi = Fraction(0)
+        for p in range(n):
+            if Ti[p][q] != 0:
+                x, y = _times(Ti[p][q], row[p])
+                lo += x
+                hi += y
+        out.append((lo, hi))
+    return out + list(row[n:])
+
+
 class _Builder:
     """The ops of a composed program: inputs (z, a), the s registers, then relabelled ops."""
 
@@ -154,18 +170,8 @@ def change_coordinates(cm: CompiledModel, symbols: Sequence, T: np.ndarray, Tinv
 
 def _compose_f(f: Program, n: int, m: int, Tq, Ti) -> Program:
     L = [[_interval_of(f.lin_mid[l, j], f.lin_rad[l, j]) for j in range(n + m)] for l in range(n)]
-    # the head over (z, a): T L_s T^-1 and T L_a
-    LsTi = [[_ZERO] * n for _ in range(n)]
-    for l in range(n):
-        for j in range(n):
-            lo = hi = Fraction(0)
-            for i in range(n):
-                if Ti[i][j] != 0:
-                    a, b = _times(Ti[i][j], L[l][i])
-                    lo += a
-                    hi += b
-            LsTi[l][j] = (lo, hi)
-    head = _interval_products(Tq, [LsTi[l] + L[l][n:] for l in range(n)])
+    # the head over (z, a): T L diag(T^-1, I)
+    head = _interval_products(Tq, [_over_z(row, Ti) for row in L])
     consts = _interval_products(Tq, [[_interval_of(f.const_mid[l], f.const_rad[l])] for l in range(n)])
     lin = [[_mid_rad(_enclosed(*e)) for e in row] for row in head]
     cst = [_mid_rad(_enclosed(*row[0])) for row in consts]
@@ -202,16 +208,7 @@ def _compose_jacobian(cm: CompiledModel, symbols: tuple, Tq, Ti) -> tuple:
         for e, (l, c) in enumerate(cm.jac_entries):
             var[(l, c)] = e
             L = [_interval_of(heads.lin_mid[e, p], heads.lin_rad[e, p]) for p in range(n + m)]
-            row = []
-            for q in range(n):
-                lo = hi = Fraction(0)
-                for p in range(n):
-                    if Ti[p][q] != 0:
-                        x, y = _times(Ti[p][q], L[p])
-                        lo += x
-                        hi += y
-                row.append((lo, hi))
-            lin_z.append(row + L[n:])
+            lin_z.append(_over_z(L, Ti))
             const_e.append(_interval_of(heads.const_mid[e], heads.const_rad[e]))
             rest_e.append(where[heads.rest[e]] if heads.rest[e] >= 0 else -1)
     const = [[(Fraction(float(cm.const_jac_lo[l, c])), Fraction(float(cm.const_jac_hi[l, c])))

@@ -482,7 +482,8 @@ class PointEnclosure:
         """Sound bounds of F(s, a) for one state and action, as two lists of floats."""
         if self._kernel is not None:   # f, eps, NaN and clip in one compiled call
             x = np.array([*s, *a], dtype=float)
-            lo, hi = _point_bounds(*self._kernel, x, self._eps_arr, self._clip_lo, self._clip_hi)
+            lo, hi = _point_bounds(*self._kernel, x, self._rows, self._cols, self._eps_arr, self._clip_lo,
+                                    self._clip_hi)
             return lo.tolist(), hi.tolist()
         flo, fhi = self.enclose_f(s, a)
         lo = [down(x - e) if e else x for x, e in zip(flo, self.eps)]
@@ -544,17 +545,15 @@ def _reach_kernel(model) -> tuple | None:
 
 
 @njit(cache=True)
-def _point_bounds(codes, a0, a1, ns, ivlo, ivhi, outputs, x, eps, clip_lo, clip_hi):
+def _point_bounds(codes, a0, a1, ns, ivlo, ivhi, outputs, x, rows, cols, eps, clip_lo, clip_hi):
     """:meth:`PointEnclosure.bounds` in one compiled call: f at the point ``x`` (the reach engine's interval
-    kernel on a degenerate box), then the same steps as the list path: ``[down(flo - eps), up(fhi + eps)]`` where
-    eps > 0, a NaN end replaced by the infinite one, the ends clipped to [clip_lo, clip_hi] (infinite: no
-    clip)."""
+    kernel on a degenerate box, output i written to entry (``rows[i]``, ``cols[i]``) = (i, 0)), then the same
+    steps as the list path: ``[down(flo - eps), up(fhi + eps)]`` where eps > 0, a NaN end replaced by the
+    infinite one, the ends clipped to [clip_lo, clip_hi] (infinite: no clip)."""
     n = eps.shape[0]
     X = x.reshape(1, x.shape[0])
     Jlo = np.empty((1, n, 1))
     Jhi = np.empty((1, n, 1))
-    rows = np.arange(n)
-    cols = np.zeros(n, dtype=np.int64)
     run_interval_program(codes, a0, a1, ns, ivlo, ivhi, outputs, X, X, rows, cols, Jlo, Jhi)
     lo = np.empty(n)
     hi = np.empty(n)

@@ -209,7 +209,6 @@ class Shield:
         self._neg_lo_hi = np.ascontiguousarray(np.concatenate([-self.box_lo, self.box_hi], axis=-1))
         self.target_ok = ok                                                              # (K, Hmax+1)
         self.looped = np.array([tb.wrap is not None for tb in self._tubes])           # (K,): admissible at any t
-        self._tube_ids = np.arange(len(checked), dtype=np.int64)
         self.enclosure = PointEnclosure(model, state_clip)
         self.policy = None if policy is None else as_batch_policy(policy, model.n_action)
         self.landing: tuple[int, int] | None = None
@@ -294,8 +293,8 @@ class Shield:
                 continue
             zlo, zhi = known if k == prefer and known is not None else interval_matvec_point(tb.Tc, lo, hi)
             rows.append([-x for x in zlo] + zhi)
-        k, j = _largest_box(np.array(rows), self._tube_ids, np.array(limits, dtype=np.int64), self._neg_lo_hi,
-                            self.target_ok, targets, prefer)
+        k, j = _largest_box(np.array(rows), np.array(limits, dtype=np.int64), self._neg_lo_hi, self.target_ok,
+                            targets, prefer)
         return None if k < 0 else (int(k), int(j))
 
     def _filter(self, s: np.ndarray, t: int, a_nn: np.ndarray, start: tuple) -> tuple[np.ndarray, bool]:
@@ -452,23 +451,22 @@ class Shield:
 
 
 @njit(cache=True)
-def _largest_box(rows, tubes, bounds, neg_lo_hi, target_ok, targets, prefer):
-    """(tube, index) of the box a set lies in (``Shield._search``): ``rows[c]`` is the set as [-lo, hi] in tube
-    ``tubes[c]``'s coordinates, tested against that tube's boxes j < ``bounds[c]`` (``target_ok`` ones when
-    ``targets``) from the largest j down; tube ``prefer`` if it has one, else the first in ``tubes`` order;
-    (-1, -1) if none."""
+def _largest_box(rows, bounds, neg_lo_hi, target_ok, targets, prefer):
+    """(tube, index) of the box a set lies in (``Shield._search``): ``rows[k]`` is the set as [-lo, hi] in tube
+    k's coordinates, tested against that tube's boxes j < ``bounds[k]`` (``target_ok`` ones when ``targets``)
+    from the largest j down; tube ``prefer`` if it has one, else the first tube that has one; (-1, -1) if
+    none."""
     width = rows.shape[1]
     first_k, first_j = -1, -1
-    for c in range(rows.shape[0]):
-        k = tubes[c]
+    for k in range(rows.shape[0]):
         if first_k >= 0 and k != prefer:
             continue
-        for j in range(bounds[c] - 1, -1, -1):
+        for j in range(bounds[k] - 1, -1, -1):
             if targets and not target_ok[k, j]:
                 continue
             inside = True
             for q in range(width):
-                if not rows[c, q] <= neg_lo_hi[k, j, q]:
+                if not rows[k, q] <= neg_lo_hi[k, j, q]:
                     inside = False
                     break
             if inside:
